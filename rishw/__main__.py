@@ -1,0 +1,5 @@
+import sys
+
+from rishw.cli import main
+
+sys.exit(main())

@@ -1,0 +1,37 @@
+"""`rishw` command line: parse, call the library, print. Errors become one clear line, no traceback."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from rishw.errors import RishwError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from rishw.cli import demo_cmd, surface_cmds
+
+    parser = argparse.ArgumentParser(prog="rishw", description="RIS beam-tracking rig: model, plans, instruments.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    surface_cmds.register(sub)
+    demo_cmd.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except RishwError as exc:
+        print(f"rishw {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"rishw {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

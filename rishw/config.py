@@ -1,0 +1,122 @@
+"""The TOML configuration and the command-line flags that override it.
+
+Every value is checked where it is used (the model's dataclasses) and any error is reported
+with where the value came from: the file's [section] key, or the flag.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from rishw.errors import ConfigError
+from rishw.model import Geometry, Link, Surface, feed as feeds
+
+# section -> allowed keys; a key not listed here is a typo and an error.
+SCHEMA: dict[str, tuple[str, ...]] = {
+    "surface": ("rows", "cols", "freq_hz", "spacing_wl", "bits", "mounting", "element_q"),
+    "feed": ("kind", "f_over_d", "q", "amplitude", "phase"),
+    "link": ("tx_power_dbm", "terminal_gain_dbi", "distance_m", "losses_db"),
+}
+
+
+@dataclass
+class Config:
+    """What the commands need: the surface, the link, and the raw values with their sources."""
+
+    surface: Surface
+    link: Link
+    values: dict[str, dict[str, Any]] = field(default_factory=dict)
+    sources: dict[tuple[str, str], str] = field(default_factory=dict)
+
+    def section(self, name: str) -> dict[str, Any]:
+        return dict(self.values.get(name, {}))
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path}: not found; give an existing TOML file to --config") from None
+    except OSError as exc:
+        raise ConfigError(f"config file {path}: cannot be read ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path}: is not valid TOML ({exc})") from None
+
+
+def _build(cls: Callable, values: dict[str, Any], sources: dict[str, str]):
+    """cls(**values), with any error traced back to the one value that caused it."""
+    for key, value in values.items():
+        try:
+            cls(**{key: value})
+        except ConfigError as exc:
+            raise ConfigError(f"{sources[key]}: {exc}") from None
+        except TypeError:
+            raise ConfigError(f"{sources[key]}: {value!r} has the wrong type") from None
+    return cls(**values)
+
+
+def load(path: str | Path | None = None, overrides: dict[tuple[str, str], tuple[Any, str]] | None = None,
+         schema: dict[str, tuple[str, ...]] | None = None) -> Config:
+    """Read the TOML file (if any), apply flag overrides {(section, key): (value, "--flag")}."""
+    schema = {**SCHEMA, **(schema or {})}
+    values: dict[str, dict[str, Any]] = {name: {} for name in schema}
+    sources: dict[tuple[str, str], str] = {}
+    base = Path(".")
+    if path is not None:
+        path = Path(path)
+        base = path.parent
+        for name, section in _read_toml(path).items():
+            if name not in schema:
+                raise ConfigError(f"config file {path}: unknown section [{name}]; allowed: {', '.join(schema)}")
+            if not isinstance(section, dict):
+                raise ConfigError(f"config file {path}: {name} must be a [{name}] table")
+            for key, value in section.items():
+                if key not in schema[name]:
+                    raise ConfigError(f"config file {path} [{name}]: unknown key {key!r}; "
+                                      f"allowed: {', '.join(schema[name])}")
+                values[name][key] = value
+                sources[(name, key)] = f"config file {path} [{name}] {key}"
+    for (name, key), (value, source) in (overrides or {}).items():
+        if value is not None:
+            values[name][key] = value
+            sources[(name, key)] = source
+    src = {name: {k: sources[(name, k)] for k in values[name]} for name in values}
+
+    geometry_values = {k: v for k, v in values["surface"].items() if k != "element_q"}
+    geometry = _build(Geometry, geometry_values, src["surface"])
+    feed = _make_feed(geometry, values["feed"], src["feed"], base)
+    try:
+        surface = Surface(geometry, feed, values["surface"].get("element_q", 1.0))
+    except ConfigError as exc:
+        raise ConfigError(f"{src['surface'].get('element_q', 'surface')}: {exc}") from None
+    link = _build(Link, values["link"], src["link"])
+    return Config(surface, link, values, sources)
+
+
+def _make_feed(geometry: Geometry, values: dict[str, Any], sources: dict[str, str], base: Path) -> feeds.Feed:
+    kind = values.get("kind", "horn")
+    where = sources.get("kind", "feed kind")
+    if kind == "horn":
+        params = {k: values[k] for k in ("f_over_d", "q") if k in values}
+        for key, value in params.items():
+            try:
+                feeds.horn(geometry, **{key: value})
+            except (ConfigError, TypeError) as exc:
+                raise ConfigError(f"{sources[key]}: {exc}") from None
+        return feeds.horn(geometry, **params)
+    if kind == "uniform":
+        return feeds.uniform(geometry)
+    if kind == "file":
+        missing = [k for k in ("amplitude", "phase") if k not in values]
+        if missing:
+            raise ConfigError(f"{where}: the file feed needs the [feed] keys amplitude and phase "
+                              f"(paths to .csv or .npy); missing: {', '.join(missing)}")
+        paths = [Path(values[k]) if Path(values[k]).is_absolute() or sources[k].startswith("--")
+                 else base / values[k] for k in ("amplitude", "phase")]
+        return feeds.from_files(geometry, *paths)
+    raise ConfigError(f"{where}: {kind!r} is not a feed; allowed: {', '.join(feeds.FEED_KINDS)} "
+                      f"(on the command line, file:AMPLITUDE,PHASE)")
