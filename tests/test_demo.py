@@ -1,0 +1,13 @@
+import json
+
+from rishw.cli import main
+
+
+def test_demo_writes_its_folder(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert str(out.resolve()) in printed.splitlines()[-1], "the folder is named at the end"
+    for name in ("feed.png", "tables.png", "pattern_cuts.png", "pattern_cuts.csv", "table_0deg.json", "table_10deg.json"):
+        assert (out / name).stat().st_size > 0, name
+    assert json.loads((out / "table_10deg.json").read_text())["az_deg"] == 10.0
