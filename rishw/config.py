@@ -13,21 +13,25 @@ from typing import Any, Callable
 
 from rishw.errors import ConfigError
 from rishw.model import Geometry, Link, Surface, feed as feeds
+from rishw.model.transients import TransientModel
 
 # section -> allowed keys; a key not listed here is a typo and an error.
 SCHEMA: dict[str, tuple[str, ...]] = {
     "surface": ("rows", "cols", "freq_hz", "spacing_wl", "bits", "mounting", "element_q"),
     "feed": ("kind", "f_over_d", "q", "amplitude", "phase"),
     "link": ("tx_power_dbm", "terminal_gain_dbi", "distance_m", "losses_db"),
+    "transient": ("switch_time_s", "droop_per_flip", "recovery_s", "margin_min", "margin_max",
+                  "unbiased_amplitude", "seed", "enabled"),
 }
 
 
 @dataclass
 class Config:
-    """What the commands need: the surface, the link, and the raw values with their sources."""
+    """What the commands need: the surface, the link, the transients, and the raw values with their sources."""
 
     surface: Surface
     link: Link
+    transient: TransientModel
     values: dict[str, dict[str, Any]] = field(default_factory=dict)
     sources: dict[tuple[str, str], str] = field(default_factory=dict)
 
@@ -94,7 +98,8 @@ def load(path: str | Path | None = None, overrides: dict[tuple[str, str], tuple[
     except ConfigError as exc:
         raise ConfigError(f"{src['surface'].get('element_q', 'surface')}: {exc}") from None
     link = _build(Link, values["link"], src["link"])
-    return Config(surface, link, values, sources)
+    transient = _build(TransientModel, values["transient"], src["transient"])
+    return Config(surface, link, transient, values, sources)
 
 
 def _make_feed(geometry: Geometry, values: dict[str, Any], sources: dict[str, str], base: Path) -> feeds.Feed:

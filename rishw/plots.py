@@ -71,3 +71,37 @@ def pattern_cuts(az_deg: np.ndarray, curves: dict[str, np.ndarray], path: str | 
     if title:
         ax.set_title(title)
     return _save(fig, path)
+
+
+def trace(t_ms: np.ndarray, curves: dict[str, np.ndarray], switches_ms: list[float], path: str | Path,
+          title: str = "") -> Path:
+    """Received level against time with the switch instants marked (the paper's Fig. 6)."""
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    for x in switches_ms:
+        ax.axvline(x, color="0.85", lw=0.8, zorder=0)
+    for label, level in curves.items():
+        ax.plot(t_ms, level, label=label, lw=1.1)
+    ax.set_xlabel("time (ms)")
+    ax.set_ylabel("received level (dB, rel. broadside peak)")
+    low = min(float(np.min(v)) for v in curves.values())
+    ax.set_ylim(max(low - 3, -60), 2)
+    ax.set_xlim(float(t_ms.min()), float(t_ms.max()))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower left")
+    ax.set_title(title + ("; grey lines: switch instants" if switches_ms else ""), fontsize=10)
+    return _save(fig, path)
+
+
+def overlay(t_ms: dict[str, np.ndarray], curves: dict[str, np.ndarray], path: str | Path, title: str = "") -> Path:
+    """Several traces on one time axis (plans compared on the same move)."""
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    for label, level in curves.items():
+        ax.plot(t_ms[label], level, label=label, lw=1.1)
+    low = min(float(np.min(v)) for v in curves.values())
+    ax.set_ylim(max(low - 3, -60), 2)
+    ax.set_xlabel("time (ms)")
+    ax.set_ylabel("received level (dB, rel. broadside peak)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower left")
+    ax.set_title(title, fontsize=10)
+    return _save(fig, path)
