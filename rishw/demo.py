@@ -38,4 +38,25 @@ def run(cfg: Config, out: Path, log=print) -> Path:
             fh.write(f"{a:g}," + ",".join(f"{v[i]:.4f}" for v in cuts.values()) + "\n")
     plots.code_tables(list(tables.values()), [f"{k:g} deg" for k in tables], out / "tables.png", bits)
     plots.pattern_cuts(az, cuts, out / "pattern_cuts.png", "azimuth cuts, el 0 deg")
+    track(cfg, out, log)
     return out
+
+
+def track(cfg: Config, out: Path, log=print) -> None:
+    """The paper's move with every plan (Fig. 6), and a large move where row-by-row fails."""
+    from rishw import plans, simulate
+
+    for (start, stop, duration, flips), folder in (((0.0, 10.0, 1.0, 16), "track_0_10"),
+                                                   ((0.0, 30.0, 3.0, 32), "track_0_30")):
+        move = plans.Move(start, stop, duration)
+        log(f"terminal {start:g} -> {stop:g} deg in {duration:g} s:")
+        traces = {}
+        for name in plans.NAMES:
+            plan = plans.build(name, cfg.surface, move, flips=flips)
+            trace = simulate.run(cfg.surface, plan, 5e-4, cfg.transient)
+            r = simulate.write(out / folder / name, cfg.surface, cfg.link, plan, trace, cfg.transient)
+            traces[name] = trace
+            log(f"  {name:12s} worst {r['worst_level_db']:7.2f} dB, with switching transients "
+                f"{r['transient_worst_level_db']:7.2f} dB, at most {r['max_flips_per_step']} flips a step")
+        plots.overlay({n: tr.t_s * 1e3 for n, tr in traces.items()}, {n: tr.level_db for n, tr in traces.items()},
+                      out / folder / "compare.png", f"terminal {start:g} -> {stop:g} deg, transients on")
