@@ -22,6 +22,8 @@ SCHEMA: dict[str, tuple[str, ...]] = {
     "link": ("tx_power_dbm", "terminal_gain_dbi", "distance_m", "losses_db"),
     "transient": ("switch_time_s", "droop_per_flip", "recovery_s", "margin_min", "margin_max",
                   "unbiased_amplitude", "seed", "enabled"),
+    "ris": ("port", "baud", "timeout_s", "retries", "reconnect_s"),
+    "ris_emulator": ("baud", "processing_delay_s", "clock_offset_us", "clock_drift_ppm", "queue_depth", "seed"),
 }
 
 
@@ -51,7 +53,7 @@ def _read_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"config file {path}: is not valid TOML ({exc})") from None
 
 
-def _build(cls: Callable, values: dict[str, Any], sources: dict[str, str]):
+def build(cls: Callable, values: dict[str, Any], sources: dict[str, str]):
     """cls(**values), with any error traced back to the one value that caused it."""
     for key, value in values.items():
         try:
@@ -91,14 +93,14 @@ def load(path: str | Path | None = None, overrides: dict[tuple[str, str], tuple[
     src = {name: {k: sources[(name, k)] for k in values[name]} for name in values}
 
     geometry_values = {k: v for k, v in values["surface"].items() if k != "element_q"}
-    geometry = _build(Geometry, geometry_values, src["surface"])
+    geometry = build(Geometry, geometry_values, src["surface"])
     feed = _make_feed(geometry, values["feed"], src["feed"], base)
     try:
         surface = Surface(geometry, feed, values["surface"].get("element_q", 1.0))
     except ConfigError as exc:
         raise ConfigError(f"{src['surface'].get('element_q', 'surface')}: {exc}") from None
-    link = _build(Link, values["link"], src["link"])
-    transient = _build(TransientModel, values["transient"], src["transient"])
+    link = build(Link, values["link"], src["link"])
+    transient = build(TransientModel, values["transient"], src["transient"])
     return Config(surface, link, transient, values, sources)
 
 

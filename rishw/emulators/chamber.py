@@ -1,0 +1,135 @@
+"""The emulated chamber: one World and a front-end per instrument, with its backdoor.
+
+Built from the same configuration as the real rig; `endpoints()` names where each emulated
+instrument listens, in the shape `rishw emulate` prints.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+
+from rishw.config import Config
+from rishw.emulators.backdoor import BackdoorServer
+from rishw.emulators.clock import DeviceClock
+from rishw.emulators.ports import PtyPort, TcpPort
+from rishw.emulators.ris_device import RisDevice
+from rishw.emulators.ris_frontend import RisFrontend
+from rishw.emulators.world import World
+from rishw.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class RisEmulatorSettings:
+    baud: int = 115200
+    processing_delay_s: float = 100e-6
+    clock_offset_us: float = 0.0
+    clock_drift_ppm: float = 0.0
+    queue_depth: int = 32
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.baud, int) and 300 <= self.baud <= 12_000_000):
+            raise ConfigError(f"baud={self.baud!r}: must be a whole number of baud from 300 to 12000000")
+        if not (isinstance(self.processing_delay_s, (int, float)) and 0 <= self.processing_delay_s <= 1):
+            raise ConfigError(f"processing_delay_s={self.processing_delay_s!r}: must be from 0 to 1 s")
+        if not (isinstance(self.clock_drift_ppm, (int, float)) and abs(self.clock_drift_ppm) <= 1000):
+            raise ConfigError(f"clock_drift_ppm={self.clock_drift_ppm!r}: must be from -1000 to 1000")
+        if not (isinstance(self.clock_offset_us, (int, float)) and 0 <= self.clock_offset_us < 2**62):
+            raise ConfigError(f"clock_offset_us={self.clock_offset_us!r}: must be >= 0")
+        if not (isinstance(self.queue_depth, int) and 1 <= self.queue_depth <= 255):
+            raise ConfigError(f"queue_depth={self.queue_depth!r}: must be from 1 to 255")
+
+
+class Chamber:
+    def __init__(self, cfg: Config, ris: RisEmulatorSettings | None = None, runtime_dir: str | None = None) -> None:
+        self.cfg = cfg
+        self.settings = ris or RisEmulatorSettings()
+        self.world = World(cfg.surface, cfg.link, cfg.transient)
+        self._own_dir = runtime_dir is None
+        self.runtime_dir = runtime_dir or tempfile.mkdtemp(prefix="rishw-emu-")
+        s = self.settings
+        self.clock = DeviceClock(s.clock_offset_us, s.clock_drift_ppm)
+        self.ris_device = RisDevice(self.world, self.clock, s.queue_depth)
+        self.ris_pty = PtyPort(os.path.join(self.runtime_dir, "ris"))
+        self.ris_tcp = TcpPort()
+        self.ris = RisFrontend(self.ris_device, [self.ris_pty, self.ris_tcp], s.baud, s.processing_delay_s, s.seed)
+        self.backdoor = BackdoorServer(self._handlers())
+        self._timers: list[threading.Timer] = []
+
+    def start(self) -> "Chamber":
+        self.ris.start()
+        self.backdoor.start()
+        return self
+
+    def stop(self) -> None:
+        for timer in self._timers:
+            timer.cancel()
+        self.backdoor.stop()
+        self.ris.stop()
+        if self._own_dir:
+            shutil.rmtree(self.runtime_dir, ignore_errors=True)
+
+    def endpoints(self) -> dict:
+        return {"ris": self.ris_pty.address, "ris_tcp": self.ris_tcp.address, "ris_baud": self.settings.baud,
+                "backdoor": self.backdoor.address, "pid": os.getpid()}
+
+    # ------------------------------------------------------------------ backdoor
+    def _handlers(self) -> dict:
+        dev, ris = self.ris_device, self.ris
+
+        def state() -> dict:
+            def read():
+                return {"table": dev.active.tolist(), "staged": dev.staged.tolist(), "dirty": sorted(dev.dirty),
+                        "queue_len": len(dev.queue) + (dev.armed is not None), "counters": dict(dev.counters),
+                        "reset_cause": dev.reset_cause, "device_us": dev.clock.device_us()}
+            out = ris.call(read)
+            out["true_table"] = self.world.table().tolist()
+            return out
+
+        def latches(since: int = 0) -> dict:
+            with self.world.lock:
+                return {"latches": self.world.latches[since:], "count": len(self.world.latches)}
+
+        def clock() -> dict:
+            return ris.call(lambda: {"offset_us": self.clock.offset_us, "drift_ppm": self.clock.drift_ppm,
+                                     "epoch_ns": self.clock.epoch_ns, "host_ns": time.monotonic_ns()})
+
+        def corrupt(n: int = 1) -> dict:
+            ris.call(setattr, ris, "corrupt_bytes", int(n))
+            return {}
+
+        def drop_replies(n: int = 1) -> dict:
+            ris.call(setattr, ris, "drop_replies", int(n))
+            return {}
+
+        def delay(seconds: float, count: int = 1) -> dict:
+            def set_delay():
+                ris.extra_delay_ns, ris.extra_delay_count = int(float(seconds) * 1e9), int(count)
+            ris.call(set_delay)
+            return {}
+
+        def unplug(for_s: float | None = None) -> dict:
+            ris.call(ris.unplug)
+            if for_s is not None:
+                timer = threading.Timer(float(for_s), lambda: ris.call(ris.plug))
+                timer.daemon = True
+                self._timers.append(timer)
+                timer.start()
+            return {}
+
+        def plug() -> dict:
+            ris.call(ris.plug)
+            return {}
+
+        def reset() -> dict:
+            ris.call(ris.brown_out)
+            return {}
+
+        return {"state": state, "latches": latches, "clock": clock, "corrupt": corrupt, "drop_replies": drop_replies,
+                "drop_acks": drop_replies, "delay": delay, "unplug": unplug, "plug": plug, "reset": reset,
+                "ping": lambda: {}}

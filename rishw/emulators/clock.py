@@ -1,0 +1,29 @@
+"""A device's free-running microsecond clock, as a crystal keeps it: offset and drift against
+the host's CLOCK_MONOTONIC, which the emulator shares with the host."""
+
+from __future__ import annotations
+
+import time
+
+
+class DeviceClock:
+    def __init__(self, offset_us: float = 0.0, drift_ppm: float = 0.0) -> None:
+        self.drift_ppm = float(drift_ppm)
+        self.offset_us = float(offset_us)
+        self.restart(time.monotonic_ns())
+
+    def restart(self, host_ns: int) -> None:
+        """Power-on or reset: the clock counts from offset_us again from host_ns."""
+        self.epoch_ns = host_ns
+
+    @property
+    def rate(self) -> float:
+        return 1.0 + self.drift_ppm * 1e-6
+
+    def device_us(self, host_ns: int | None = None) -> int:
+        host_ns = time.monotonic_ns() if host_ns is None else host_ns
+        return int(self.offset_us + (host_ns - self.epoch_ns) * self.rate / 1000.0)
+
+    def host_ns(self, device_us: float) -> int:
+        """The host instant at which the device clock reads device_us."""
+        return int(self.epoch_ns + (device_us - self.offset_us) * 1000.0 / self.rate)

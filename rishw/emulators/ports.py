@@ -1,0 +1,156 @@
+"""Byte transports of the emulated instruments: a pty (as a USB-serial adapter) and TCP loopback
+(as a serial-to-Ethernet bridge), both unpluggable and pluggable again at the same address."""
+
+from __future__ import annotations
+
+import os
+import select
+import socket
+import tty
+
+
+class PtyPort:
+    """A pseudo-terminal whose slave is reached through a stable symlink, like /dev/ttyUSB0.
+
+    Unplugging closes both ends (the host's reads and writes fail, as when a USB adapter is
+    pulled); plugging in makes a new pty behind the same symlink.
+    """
+
+    def __init__(self, link_path: str) -> None:
+        self.link_path = link_path
+        self.master = self._slave = None
+        self.plug()
+
+    @property
+    def address(self) -> str:
+        return self.link_path
+
+    @property
+    def plugged(self) -> bool:
+        return self.master is not None
+
+    def plug(self) -> None:
+        if self.plugged:
+            return
+        master, slave = os.openpty()
+        tty.setraw(slave)  # no echo, no line discipline: a UART passes bytes as they are
+        os.set_blocking(master, False)
+        tmp = f"{self.link_path}.new"
+        if os.path.lexists(tmp):
+            os.unlink(tmp)
+        os.symlink(os.ttyname(slave), tmp)
+        os.replace(tmp, self.link_path)
+        self.master, self._slave = master, slave
+
+    def unplug(self) -> None:
+        if not self.plugged:
+            return
+        for fd in (self.master, self._slave):
+            os.close(fd)
+        self.master = self._slave = None
+        if os.path.lexists(self.link_path):
+            os.unlink(self.link_path)
+
+    def fds(self) -> list[int]:
+        return [self.master] if self.plugged else []
+
+    def read(self, fd: int) -> bytes | None:
+        """Bytes waiting (b"" if none); None never (a pty master does not see the host close)."""
+        try:
+            return os.read(self.master, 65536)
+        except BlockingIOError:
+            return b""
+
+    def write(self, data: bytes) -> None:
+        if self.plugged:
+            view = memoryview(data)
+            while view:
+                try:
+                    view = view[os.write(self.master, view):]
+                except BlockingIOError:
+                    select.select([], [self.master], [], 0.05)
+
+    def close(self) -> None:
+        self.unplug()
+
+
+class TcpPort:
+    """TCP loopback: one host connection at a time, at the same port across unplug and plug."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0) -> None:
+        self.host = host
+        self.port = port
+        self.listener: socket.socket | None = None
+        self.client: socket.socket | None = None
+        self.plug()
+
+    @property
+    def address(self) -> str:
+        return f"socket://{self.host}:{self.port}"
+
+    @property
+    def plugged(self) -> bool:
+        return self.listener is not None
+
+    def plug(self) -> None:
+        if self.plugged:
+            return
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind((self.host, self.port))
+        s.listen(1)
+        s.setblocking(False)
+        self.port = s.getsockname()[1]
+        self.listener = s
+
+    def unplug(self) -> None:
+        self._drop_client()
+        if self.listener is not None:
+            self.listener.close()
+            self.listener = None
+
+    def _drop_client(self) -> None:
+        if self.client is not None:
+            try:
+                self.client.close()
+            finally:
+                self.client = None
+
+    def fds(self) -> list[int]:
+        if not self.plugged:
+            return []
+        return [self.client.fileno()] if self.client is not None else [self.listener.fileno()]
+
+    def read(self, fd: int) -> bytes | None:
+        """Bytes waiting; None when the host closed its connection."""
+        if self.client is None:
+            try:
+                conn, _ = self.listener.accept()
+            except BlockingIOError:
+                return b""
+            conn.setblocking(False)
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self.client = conn
+            return b""
+        try:
+            data = self.client.recv(65536)
+        except BlockingIOError:
+            return b""
+        except OSError:
+            data = b""
+        if not data:
+            self._drop_client()
+            return None
+        return data
+
+    def write(self, data: bytes) -> None:
+        if self.client is not None:
+            try:
+                self.client.setblocking(True)
+                self.client.sendall(data)
+                self.client.setblocking(False)
+            except OSError:
+                self._drop_client()
+
+    def close(self) -> None:
+        self.unplug()

@@ -1,0 +1,211 @@
+"""The RIS controller's UART, emulated: bytes paced at the configured baud, faults on demand.
+
+One thread runs an event loop over the ports: a frame is acted on only when its last byte
+would have arrived on a real wire (10 bit times a byte, 8N1) plus the processing delay, a
+reply reaches the host only when its last byte would have, and timed latches run at their
+device time (the loop wakes a little early and spins the last stretch, for accuracy).
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import os
+import queue
+import random
+import select
+import threading
+import time
+from concurrent.futures import Future
+
+import firmware_protocol as fp
+from rishw.emulators.ris_device import RisDevice
+
+SPIN_NS = 1_500_000  # wake this early for a timed latch, then spin
+ACTION_SPIN_NS = 300_000  # and this early for any other action (frame processing, a reply due)
+
+
+class RisFrontend:
+    def __init__(self, device: RisDevice, ports: list, baud: int = 115200, processing_delay_s: float = 100e-6,
+                 seed: int = 0) -> None:
+        self.device = device
+        self.ports = ports
+        self.baud = baud
+        self.byte_ns = int(10e9 / baud)
+        self.processing_ns = int(processing_delay_s * 1e9)
+        self._rng = random.Random(seed)
+        self._actions: list = []  # heap of (due_ns, order, kind, port, payload)
+        self._order = itertools.count()
+        self._decoders = {id(p): fp.StreamDecoder(on_error=self._bad_frame) for p in ports}
+        self._rx_busy = {id(p): 0 for p in ports}
+        self._tx_busy = {id(p): 0 for p in ports}
+        self._current_port = None
+        self._pending_errors: list = []
+        self._commands: queue.Queue = queue.Queue()
+        self._wake_r, self._wake_w = os.pipe()
+        self._running = False
+        self._thread: threading.Thread | None = None
+        # faults, set through the backdoor
+        self.corrupt_bytes = 0
+        self.drop_replies = 0
+        self.extra_delay_ns = 0
+        self.extra_delay_count = 0
+
+    # ------------------------------------------------------------------ control (any thread)
+    def start(self) -> None:
+        self._running = True
+        self._thread = threading.Thread(target=self._loop, name="ris-frontend", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._running = False
+        os.write(self._wake_w, b"x")
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        for p in self.ports:
+            p.close()
+        os.close(self._wake_r)
+        os.close(self._wake_w)
+
+    def call(self, fn, *args):
+        """Run fn(*args) on the front-end's thread (so it never races the device) and return its result."""
+        fut: Future = Future()
+        self._commands.put((fut, fn, args))
+        os.write(self._wake_w, b"x")
+        return fut.result(timeout=5)
+
+    # ------------------------------------------------------------------ loop
+    def _loop(self) -> None:
+        while self._running:
+            now = time.monotonic_ns()
+            deadline = self._next_deadline()
+            timeout = None if deadline is None else max(0.0, (deadline - now) / 1e9)
+            fds = [self._wake_r] + [fd for p in self.ports for fd in p.fds()]
+            try:
+                readable, _, _ = select.select(fds, [], [], timeout)
+            except (OSError, ValueError):
+                readable = []  # a port was unplugged under us: go round again
+            if self._wake_r in readable:
+                os.read(self._wake_r, 4096)
+                self._run_commands()
+            for p in self.ports:
+                for fd in p.fds():
+                    if fd in readable:
+                        self._receive(p, fd)
+            self._run_due()
+
+    def _run_commands(self) -> None:
+        while True:
+            try:
+                fut, fn, args = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                fut.set_result(fn(*args))
+            except Exception as exc:  # reported to the caller, never kills the loop
+                fut.set_exception(exc)
+
+    def _next_deadline(self) -> int | None:
+        """When the loop must be awake: early enough to spin to the next action or latch."""
+        times = [self._actions[0][0] - ACTION_SPIN_NS] if self._actions else []
+        latch = self.device.next_due_ns()
+        if latch is not None:
+            times.append(latch - SPIN_NS)
+        return min(times) if times else None
+
+    def _schedule(self, due_ns: int, kind: str, port, payload) -> None:
+        heapq.heappush(self._actions, (due_ns, next(self._order), kind, port, payload))
+
+    def _receive(self, port, fd: int) -> None:
+        data = port.read(fd)
+        now = time.monotonic_ns()
+        key = id(port)
+        if data is None:  # the host went away: a half-received frame is lost
+            self._decoders[key].reset()
+            return
+        if not data:
+            return
+        if self.corrupt_bytes:
+            n = min(self.corrupt_bytes, len(data))
+            self.corrupt_bytes -= n
+            data = bytes(b ^ self._rng.randrange(1, 256) for b in data[:n]) + data[n:]
+        start = max(now, self._rx_busy[key])
+        self._rx_busy[key] = start + len(data) * self.byte_ns
+        decoder = self._decoders[key]
+        pos = 0
+        while pos < len(data):
+            end = data.find(0, pos)
+            end = len(data) - 1 if end < 0 else end
+            arrival = start + (end + 1) * self.byte_ns
+            self._current_port = port
+            self._pending_errors = []
+            for msg in decoder.feed(data[pos:end + 1]):
+                self._schedule(arrival + self.processing_ns, "frame", port, msg)
+            for err in self._pending_errors:
+                self._schedule(arrival + self.processing_ns, "reject", port, err)
+            pos = end + 1
+
+    def _bad_frame(self, err: fp.ProtocolError) -> None:
+        if err.seq is not None:
+            self._pending_errors.append(err)
+        else:
+            self.device.count_bad_frame(err)
+
+    def _run_due(self) -> None:
+        while True:
+            now = time.monotonic_ns()
+            latch = self.device.next_due_ns()
+            action = self._actions[0][0] if self._actions else None
+            if latch is not None and latch - now <= SPIN_NS and (action is None or latch <= action):
+                while time.monotonic_ns() < latch:
+                    pass
+                now = time.monotonic_ns()
+                for event in self.device.due(now):
+                    for p in self.ports:
+                        if p.fds():
+                            self._transmit(p, event, now)
+                continue
+            if action is None or action - now > ACTION_SPIN_NS:
+                return
+            while time.monotonic_ns() < action:
+                pass
+            now = time.monotonic_ns()
+            _, _, kind, port, payload = heapq.heappop(self._actions)
+            if kind == "write":
+                port.write(payload)
+            elif kind == "frame":
+                for reply in self.device.handle(payload, now):
+                    self._transmit(port, reply, now)
+            elif kind == "reject":
+                for reply in self.device.reject(payload):
+                    self._transmit(port, reply, now)
+
+    def _transmit(self, port, reply: fp.Message, now: int) -> None:
+        if self.drop_replies and not isinstance(reply, fp.Latched):
+            self.drop_replies -= 1
+            return
+        delay = 0
+        if self.extra_delay_count:
+            self.extra_delay_count -= 1
+            delay = self.extra_delay_ns
+        data = fp.encode(reply)
+        key = id(port)
+        start = max(now + delay, self._tx_busy[key])
+        done = start + len(data) * self.byte_ns
+        self._tx_busy[key] = done
+        self._schedule(done, "write", port, data)
+
+    # ------------------------------------------------------------------ faults (front-end thread)
+    def unplug(self) -> None:
+        for p in self.ports:
+            p.unplug()
+            self._decoders[id(p)].reset()
+        self._actions = [a for a in self._actions if a[2] != "write"]
+        heapq.heapify(self._actions)
+
+    def plug(self) -> None:
+        for p in self.ports:
+            p.plug()
+
+    def brown_out(self) -> None:
+        self.device.brown_out(time.monotonic_ns())

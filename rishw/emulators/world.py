@@ -1,0 +1,51 @@
+"""The emulated chamber's physical world: one truth shared by every emulated instrument.
+
+The RIS controller changes the surface, the turntable (later) turns it, the power meter
+(later) measures what eq. 2 and the link budget give for the true surface, transients
+included, at the instant of each measurement. Times are host CLOCK_MONOTONIC nanoseconds.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from rishw.model import Link, Surface, direction
+from rishw.model.transients import SurfaceState, TransientModel
+
+
+class World:
+    def __init__(self, surface: Surface | None = None, link: Link | None = None,
+                 transient: TransientModel | None = None) -> None:
+        self.surface = surface or Surface()
+        self.link = link or Link()
+        self.transient = transient or TransientModel()
+        self.lock = threading.RLock()
+        self._state = SurfaceState(self.surface.feed, self.surface.geometry.bits,
+                                   np.zeros(self.surface.geometry.shape, dtype=np.uint8), self.transient)
+        self.latches: list[dict] = []  # every change of the true surface, for the backdoor
+        self.terminal_az_deg = 0.0  # terminal azimuth relative to the surface (turntable: later)
+        self.terminal_el_deg = 0.0
+
+    def apply(self, table: np.ndarray, host_ns: int | None = None, source: str = "", **info) -> int:
+        """The surface takes `table` at host_ns; returns the number of elements that flip."""
+        host_ns = time.monotonic_ns() if host_ns is None else host_ns
+        with self.lock:
+            flips = self._state.switch(host_ns / 1e9, table)
+            self.latches.append({"host_ns": host_ns, "flips": flips, "source": source, **info})
+            return flips
+
+    def table(self) -> np.ndarray:
+        with self.lock:
+            return self._state.table_at(float("inf")).copy()
+
+    def level_db(self, host_ns: int | None = None) -> float:
+        """Level toward the terminal at host_ns, transients included, relative to the broadside peak."""
+        host_ns = time.monotonic_ns() if host_ns is None else host_ns
+        with self.lock:
+            w = self._state.weights(host_ns / 1e9)
+            u = direction(self.terminal_az_deg, self.terminal_el_deg)[None]
+        power = np.abs(self.surface.field_of_weights(w, u)[0]) ** 2
+        return float(10 * np.log10(max(power, 1e-300) / self.surface.reference_power))
