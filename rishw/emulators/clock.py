@@ -3,6 +3,7 @@ the host's CLOCK_MONOTONIC, which the emulator shares with the host."""
 
 from __future__ import annotations
 
+import math
 import time
 
 
@@ -25,5 +26,5 @@ class DeviceClock:
         return int(self.offset_us + (host_ns - self.epoch_ns) * self.rate / 1000.0)
 
     def host_ns(self, device_us: float) -> int:
-        """The host instant at which the device clock reads device_us."""
-        return int(self.epoch_ns + (device_us - self.offset_us) * 1000.0 / self.rate)
+        """The first host instant at which the device clock reads device_us."""
+        return math.ceil(self.epoch_ns + (device_us - self.offset_us) * 1000.0 / self.rate)

@@ -1,0 +1,109 @@
+"""The emulated firmware's semantics, without a transport: as strict as PROTOCOL.md."""
+
+import time
+
+import numpy as np
+import pytest
+
+import firmware_protocol as fp
+from rishw.emulators.clock import DeviceClock
+from rishw.emulators.ris_device import RisDevice
+from rishw.emulators.world import World
+
+
+@pytest.fixture
+def dev():
+    return RisDevice(World(), DeviceClock(offset_us=1000.0, drift_ppm=50.0), queue_depth=4)
+
+
+ROW1 = fp.pack_row([1] * 16, 1)
+ROW_A = fp.pack_row([1, 0] * 8, 1)
+
+
+def one(dev, msg, now=None):
+    replies = dev.handle(msg, time.monotonic_ns() if now is None else now)
+    assert len(replies) == 1
+    return replies[0]
+
+
+def test_stage_then_latch_applies_all_rows_at_once(dev):
+    assert isinstance(one(dev, fp.WriteRow(row=2, data=ROW1, seq=1)), fp.Ack)
+    assert isinstance(one(dev, fp.WriteRow(row=5, data=ROW_A, seq=2)), fp.Ack)
+    assert not dev.world.table().any(), "staged rows are not visible before a latch"
+    assert one(dev, fp.ReadRow(row=2, staged=True, seq=3)).data == ROW1
+    assert one(dev, fp.ReadRow(row=2, staged=False, seq=4)).data == b"\x00\x00"
+    status = one(dev, fp.Status(seq=5))
+    assert status.dirty_rows() == [2, 5]
+    ack = one(dev, fp.Latch(seq=6))
+    table = dev.world.table()
+    assert table[2].all() and list(table[5]) == [1, 0] * 8
+    assert len(dev.world.latches) == 1 and dev.world.latches[0]["flips"] == 24
+    assert one(dev, fp.Status(seq=7)).last_latch_us == ack.t_us
+    assert one(dev, fp.Status(seq=8)).dirty_rows() == []
+
+
+def test_retransmission_is_not_executed_twice(dev):
+    msg = fp.WriteRow(row=0, data=ROW1, latch=True, seq=9)
+    first = one(dev, msg)
+    again = one(dev, msg)
+    assert first == again and dev.counters["retransmits"] == 1 and dev.counters["latches"] == 1
+    other = one(dev, fp.WriteRow(row=1, data=ROW1, latch=True, seq=9))  # same seq, new content: a new request
+    assert other != first and dev.counters["latches"] == 2
+
+
+def test_write_rows_is_atomic(dev):
+    nak = one(dev, fp.WriteRows(rows=((0, ROW1), (16, ROW1)), latch=True, seq=1))
+    assert isinstance(nak, fp.Nak) and nak.code == fp.NakCode.ROW_OUT_OF_RANGE and nak.detail == 16
+    assert not dev.dirty and not dev.world.table().any()
+    nak = one(dev, fp.WriteRows(rows=((0, ROW1), (0, ROW_A)), seq=2))
+    assert nak.code == fp.NakCode.INVALID_ARGUMENT
+    nak = one(dev, fp.WriteRows(rows=((3, b"\x00"),), seq=3))
+    assert nak.code == fp.NakCode.BAD_ROW_DATA
+    assert one(dev, fp.WriteRows(rows=(), seq=4)).code == fp.NakCode.BAD_LENGTH
+
+
+def test_reply_types_and_table_crc(dev):
+    assert one(dev, fp.Ack(acked_type=1, t_us=0, seq=1)).code == fp.NakCode.UNKNOWN_TYPE
+    one(dev, fp.WriteRows(rows=tuple((m, ROW_A) for m in range(16)), latch=True, seq=2))
+    crc = one(dev, fp.TableCrc(seq=3)).crc
+    assert crc == fp.table_crc([ROW_A] * 16)
+
+
+def test_latch_at_and_schedule_run_on_the_device_clock(dev):
+    now = time.monotonic_ns()
+    t_dev = dev.clock.device_us(now)
+    assert one(dev, fp.LatchAt(t_us=t_dev + 1000, seq=1), now).code == fp.NakCode.NOTHING_STAGED
+    one(dev, fp.WriteRow(row=0, data=ROW1, seq=2), now)
+    assert one(dev, fp.LatchAt(t_us=t_dev - 1, seq=3), now).code == fp.NakCode.TIME_PAST
+    assert isinstance(one(dev, fp.LatchAt(t_us=t_dev + 1000, seq=4), now), fp.Ack)
+    assert isinstance(one(dev, fp.Schedule(t_us=t_dev + 500, rows=((7, ROW_A),), seq=5), now), fp.Ack)
+    assert dev.next_due_ns() == dev.clock.host_ns(t_dev + 500)
+    assert dev.due(now) == []
+    events = dev.due(dev.clock.host_ns(t_dev + 500))
+    assert [e.seq for e in events] == [5] and list(dev.world.table()[7]) == [1, 0] * 8
+    assert not dev.world.table()[0].any(), "LATCH_AT not yet"
+    events = dev.due(dev.clock.host_ns(t_dev + 2000))  # reached late: applied at once, time reported
+    assert [e.seq for e in events] == [4] and events[0].t_us >= t_dev + 2000
+    assert dev.world.table()[0].all()
+
+
+def test_queue_full_cancel_and_reset(dev):
+    now = time.monotonic_ns()
+    t = dev.clock.device_us(now) + 10_000
+    for i in range(4):
+        assert isinstance(one(dev, fp.Schedule(t_us=t + i, rows=((i, ROW1),), seq=10 + i), now), fp.Ack)
+    assert one(dev, fp.Schedule(t_us=t + 9, rows=((9, ROW1),), seq=20), now).code == fp.NakCode.QUEUE_FULL
+    assert one(dev, fp.CancelSchedule(seq=21), now).queue_free == 4
+    one(dev, fp.WriteRow(row=1, data=ROW1, latch=True, seq=22), now)
+    one(dev, fp.WriteRow(row=2, data=ROW1, seq=23), now)
+    one(dev, fp.Reset(seq=24), now)
+    assert not dev.world.table().any() and not dev.dirty and dev.reset_cause == fp.RESET_COMMAND
+    assert dev.world.latches[-1]["source"] == "reset"
+    assert one(dev, fp.Status(seq=25)).uptime_us < 1_000_000 + 1000
+
+
+def test_device_clock_drift():
+    clock = DeviceClock(offset_us=0, drift_ppm=50)
+    t0 = clock.epoch_ns
+    assert clock.device_us(t0 + 1_000_000_000) == 1_000_050
+    assert abs(clock.host_ns(1_000_050) - (t0 + 1_000_000_000)) <= 1

@@ -1,0 +1,174 @@
+"""The RIS driver against the emulated chamber in its own process, over a pty and TCP.
+
+Every fault is survived: the driver recovers or raises a clear error, and the surface never
+ends in a state the host did not command without the host knowing.
+"""
+
+import numpy as np
+import pytest
+
+from emulator_process import emulator
+from rishw import plans
+from rishw.drivers.ris import RisConnectionError, RisController, RisNakError, RisStateError
+from rishw.emulators.backdoor import BackdoorClient
+from rishw.model import Surface
+
+RNG = np.random.default_rng(42)
+TABLES = [RNG.integers(0, 2, (16, 16)).astype(np.uint8) for _ in range(4)]
+
+
+@pytest.fixture
+def chamber():
+    with emulator() as (endpoints, proc):
+        with BackdoorClient(endpoints["backdoor"]) as backdoor:
+            yield endpoints, backdoor
+
+
+def true_table(backdoor) -> np.ndarray:
+    return np.array(backdoor.call("state")["true_table"], dtype=np.uint8)
+
+
+def host_knows_the_truth(ris, backdoor) -> None:
+    np.testing.assert_array_equal(ris.table, true_table(backdoor))
+
+
+@pytest.mark.parametrize("transport", ["ris", "ris_tcp"])
+def test_write_all_rows_and_read_back(chamber, transport):
+    endpoints, backdoor = chamber
+    with RisController(endpoints[transport], expect_shape=(16, 16), expect_bits=1) as ris:
+        for m in range(16):
+            ris.write_row(m, TABLES[0][m])
+        assert not true_table(backdoor).any(), "staged only"
+        assert ris.status().dirty_rows() == list(range(16))
+        np.testing.assert_array_equal(np.stack([ris.read_row(m, staged=True) for m in range(16)]), TABLES[0])
+        ris.latch()
+        np.testing.assert_array_equal(ris.read_table(), TABLES[0])
+        np.testing.assert_array_equal(true_table(backdoor), TABLES[0])
+        ris.write_table(TABLES[1])
+        host_knows_the_truth(ris, backdoor)
+        latches = backdoor.call("latches")["latches"]
+        assert len(latches) == 2, "one latch per table: all rows at one instant"
+
+
+def test_corrupted_bytes_are_retried(chamber):
+    endpoints, backdoor = chamber
+    with RisController(endpoints["ris"]) as ris:
+        ris.write_table(TABLES[0])
+        backdoor.call("corrupt", n=6)
+        ris.write_table(TABLES[1])
+        host_knows_the_truth(ris, backdoor)
+        counters = backdoor.call("state")["counters"]
+        assert counters["crc_errors"] + counters["framing_errors"] >= 1
+
+
+def test_lost_acks_never_apply_twice(chamber):
+    endpoints, backdoor = chamber
+    with RisController(endpoints["ris"]) as ris:
+        ris.write_table(TABLES[0])
+        before = backdoor.call("latches")["count"]
+        backdoor.call("drop_acks", n=2)
+        ris.write_table(TABLES[1])
+        host_knows_the_truth(ris, backdoor)
+        assert backdoor.call("latches")["count"] == before + 1, "the retransmitted write latched once"
+        assert backdoor.call("state")["counters"]["retransmits"] == 2
+
+
+def test_late_answers_are_matched_by_seq(chamber):
+    endpoints, backdoor = chamber
+    with RisController(endpoints["ris"], timeout_s=0.05) as ris:
+        backdoor.call("delay", seconds=0.08, count=1)
+        ris.write_table(TABLES[2])
+        assert ris.time_us() > 0 and ris.table_crc() == ris.crc_of(TABLES[2])
+        host_knows_the_truth(ris, backdoor)
+
+
+def test_unplug_and_replug(chamber):
+    endpoints, backdoor = chamber
+    with RisController(endpoints["ris"], reconnect_s=5.0) as ris:
+        ris.write_table(TABLES[0])
+        backdoor.call("unplug", for_s=0.3)
+        ris.write_table(TABLES[1])
+        host_knows_the_truth(ris, backdoor)
+
+
+def test_port_that_stays_away_is_a_clear_error(chamber):
+    endpoints, backdoor = chamber
+    with RisController(endpoints["ris"], reconnect_s=0.3) as ris:
+        ris.write_table(TABLES[0])
+        backdoor.call("unplug")
+        with pytest.raises(RisConnectionError, match=f"{endpoints['ris']}.*vanished.*check"):
+            ris.write_table(TABLES[1])
+        backdoor.call("plug")
+        ris.open()
+        assert ris.table_crc() == ris.crc_of(TABLES[0]), "the failed write left the old table, and the host knows it"
+
+
+def test_brown_out_is_detected_and_repaired(chamber):
+    endpoints, backdoor = chamber
+    with RisController(endpoints["ris"]) as ris:
+        ris.write_table(TABLES[0])
+        backdoor.call("reset")
+        assert ris.table_crc() != ris.crc_of(ris.table), "the host can see the surface lost its table"
+        ris.write_table(TABLES[1])  # only changed rows are sent; verification catches the rest
+        host_knows_the_truth(ris, backdoor)
+        assert ris.status().reset_cause == 2
+
+
+def test_refusals_are_clear(chamber):
+    endpoints, _ = chamber
+    with RisController(endpoints["ris"]) as ris:
+        with pytest.raises(RisNakError, match="row index beyond the surface"):
+            ris.write_row(16, TABLES[0][0])
+        with pytest.raises(RisNakError, match="already passed"):
+            ris.write_row(0, TABLES[0][0])
+            ris.latch_at(1)
+    with pytest.raises(RisConnectionError, match="drives 16 x 16.*says 8 x 8"):
+        RisController(endpoints["ris"], expect_shape=(8, 8)).open()
+
+
+def test_state_error_when_the_surface_will_not_take_the_table(chamber, monkeypatch):
+    endpoints, backdoor = chamber
+    with RisController(endpoints["ris"]) as ris:
+        ris.write_table(TABLES[0])
+        monkeypatch.setattr(ris, "_stage_and_latch", lambda table: ris.time_us())  # a write that never lands
+        with pytest.raises(RisStateError, match="does not hold the table") as err:
+            ris.write_table(TABLES[1])
+        np.testing.assert_array_equal(err.value.actual, TABLES[0])
+        host_knows_the_truth(ris, backdoor)
+
+
+def test_scheduled_plan_runs_on_the_device_clock(chamber):
+    endpoints, backdoor = chamber
+    surface = Surface()
+    plan = plans.build("row-by-row", surface, plans.Move(0, 10, 0.4))
+    with RisController(endpoints["ris"]) as ris:
+        ris.write_table(plan.start_table)
+        fit = ris.sync_clock(8)
+        t0 = ris.time_us() + 100_000
+        for step in plan.steps:
+            if not step.noop:
+                rows = {int(m): step.table[m] for m in np.unique(step.flips[:, 0])}
+                ris.schedule(t0 + int(step.t_s * 1e6), rows)
+        expected = sum(not s.noop for s in plan.steps)
+        events = []
+        while len(events) < expected:
+            got = ris.poll_events(2.0)
+            assert got, "LATCHED events stopped coming"
+            events += got
+        assert [e.t_us >= t0 for e in events] == [True] * expected
+        assert events[-1].crc == ris.crc_of(plan.final_table())
+        np.testing.assert_array_equal(true_table(backdoor), plan.final_table())
+        assert abs(fit.drift_ppm) < 2000
+
+
+def test_prepared_frames_apply_the_plan(chamber):
+    endpoints, backdoor = chamber
+    plan = plans.build("flip-budget", Surface(), plans.Move(0, 10, 1))
+    with RisController(endpoints["ris"]) as ris:
+        ris.write_table(plan.start_table)
+        prepared = ris.prepare(plan)
+        assert len(prepared.steps) == sum(not s.noop for s in plan.steps)
+        for step in prepared.steps:
+            ris.exchange(step.frame, step.seq, __import__("firmware_protocol").Ack, "step")
+            assert ris.table_crc() == step.crc
+        np.testing.assert_array_equal(true_table(backdoor), plan.final_table())
