@@ -1,9 +1,11 @@
 """Estimating a device clock against the host's CLOCK_MONOTONIC from timestamped round trips.
 
-Each sample brackets the device's reading between the earliest host instant it can have been
-taken (request sent + its wire time) and the latest (reply received - its wire time); the
-midpoint is the estimate. A least-squares line through the samples gives offset and drift, as
-NTP-like and PTP-like schemes do; samples with the longest round trips are discarded first.
+The device stamps a TIME request at the arrival of its last byte (PROTOCOL.md), so each sample
+brackets that instant between the request's write plus its wire time (earliest) and the
+reply's arrival less its wire time (latest). The earliest bound is the estimate: it is off only
+by the host's write latency, which the tightest round trips minimise; the latest bound only
+serves to rank the samples. A least-squares line through the kept samples gives offset and
+drift, as NTP-like schemes do.
 """
 
 from __future__ import annotations
@@ -34,18 +36,26 @@ class ClockFit:
         return int(self.ref_ns + (device_us - self.offset_us) * 1000.0 / self.rate)
 
 
-def fit(samples: list[tuple[int, int, int]], keep: float = 0.7) -> ClockFit:
-    """samples: (host_ns earliest, host_ns latest, device_us). Keeps the tightest `keep` fraction."""
+MIN_BASELINE_US = 2e6  # below this the drift is not estimated: sample noise would dominate it
+
+
+def fit(samples: list[tuple[int, int, int]], keep: float = 0.4) -> ClockFit:
+    """samples: (host_ns earliest, host_ns latest, device_us). Keeps the tightest `keep` fraction.
+
+    Over less than MIN_BASELINE_US of host time only the offset is fitted (rate 1): 20 us of
+    timestamp noise over 0.1 s would otherwise mean a 200 ppm error in the rate, worse than a
+    crystal's own tolerance.
+    """
     if len(samples) < 2:
         raise ValueError("a clock fit needs at least two samples")
     arr = np.array(samples, dtype=np.float64)
     width = arr[:, 1] - arr[:, 0]
     kept = arr[width <= np.quantile(width, keep)] if len(arr) >= 4 else arr
-    host = (kept[:, 0] + kept[:, 1]) / 2
+    host = kept[:, 0]
     ref = int(host[0])
     x = (host - ref) / 1000.0  # us
     y = kept[:, 2]
-    if np.ptp(x) < 1.0:
+    if np.ptp(x) < MIN_BASELINE_US:
         rate, offset = 1.0, float(np.mean(y - x))
     else:
         rate, offset = np.polyfit(x, y, 1)

@@ -354,17 +354,29 @@ class RisController:
         return self.request(fp.CancelSchedule())
 
     def sync_clock(self, samples: int = 16, fit_from: list | None = None) -> ClockFit:
-        """Estimate the device clock against CLOCK_MONOTONIC from TIME round trips."""
+        """Estimate the device clock against CLOCK_MONOTONIC from TIME round trips.
+
+        A sample is (host instant the request's last byte reached the device at the earliest,
+        latest, device reading); the write's return starts the bracket, since the bytes are with
+        the OS by then. A round trip that times out is simply not a sample.
+        """
         points = list(fit_from or [])
         byte_ns = 10e9 / self.baudrate
         for _ in range(samples):
             seq = self.next_seq()
             frame = fp.encode(fp.Time(seq=seq))
-            sent = time.monotonic_ns()
-            reply = self.exchange(frame, seq, fp.TimeReply, "TIME")
+            try:
+                self.port.write(frame)
+                written = time.monotonic_ns()
+                reply = self._wait_reply(seq, self.timeout_for(frame))
+            except (serial.SerialException, OSError) as exc:
+                self._reconnect(exc)
+                continue
             received = time.monotonic_ns()
-            reply_len = len(fp.encode(reply))
-            points.append((sent + len(frame) * byte_ns, received - reply_len * byte_ns, reply.t_us))
+            if isinstance(reply, fp.TimeReply):
+                points.append((written + len(frame) * byte_ns, received - len(fp.encode(reply)) * byte_ns, reply.t_us))
+        if len(points) < 2:
+            raise RisTimeoutError(f"RIS controller at {self.url}: too few TIME replies to estimate its clock")
         self.clock_samples = points
         return fit(points)
 

@@ -27,7 +27,8 @@ class BackdoorServer:
         self.server = socketserver.ThreadingTCPServer((host, port), Handler)
         self.server.daemon_threads = True
         self.address = "{}:{}".format(*self.server.server_address)
-        self._thread = threading.Thread(target=self.server.serve_forever, name="backdoor", daemon=True)
+        self._thread = threading.Thread(target=self.server.serve_forever, kwargs={"poll_interval": 0.05},
+                                        name="backdoor", daemon=True)
 
     def dispatch(self, line: bytes) -> dict:
         try:

@@ -85,9 +85,11 @@ class RisDevice:
         return t_us
 
     # ------------------------------------------------------------------ requests
-    def handle(self, msg: fp.Message, host_ns: int) -> list[fp.Message]:
-        """Replies to one well-formed frame; a retransmission (same seq, same content) is answered
-        from the cache of the last DEDUP_DEPTH requests and not executed again."""
+    def handle(self, msg: fp.Message, host_ns: int, arrival_ns: int | None = None) -> list[fp.Message]:
+        """Replies to one well-formed frame that arrived (its last byte) at arrival_ns and is
+        processed at host_ns; a retransmission (same seq, same content) is answered from the
+        cache of the last DEDUP_DEPTH requests and not executed again."""
+        self._arrival_ns = host_ns if arrival_ns is None else arrival_ns
         self.counters["rx_frames"] += 1
         cached = self.cache.get(msg.seq)
         if cached is not None and cached[0] == msg:
@@ -168,8 +170,8 @@ class RisDevice:
                                    reset_cause=self.reset_cause, dirty_mask=bytes(mask), seq=msg.seq)]
         if isinstance(msg, fp.Reset):
             return [self._ack(msg, now_us)]
-        if isinstance(msg, fp.Time):
-            return [fp.TimeReply(t_us=now_us, seq=msg.seq)]
+        if isinstance(msg, fp.Time):  # stamped at the arrival of the request's last byte
+            return [fp.TimeReply(t_us=self.clock.device_us(self._arrival_ns), seq=msg.seq)]
         if isinstance(msg, fp.LatchAt):
             if not self.dirty:
                 return [self._nak(msg.TYPE, fp.NakCode.NOTHING_STAGED, msg.seq)]

@@ -23,6 +23,17 @@ from rishw.emulators.ris_device import RisDevice
 
 SPIN_NS = 1_500_000  # wake this early for a timed latch, then spin
 ACTION_SPIN_NS = 300_000  # and this early for any other action (frame processing, a reply due)
+LATCH_GUARD_NS = 1_000_000  # no other work is started this close before a timed latch
+
+
+def realtime_priority(priority: int = 10) -> bool:
+    """SCHED_FIFO for the calling thread where permitted (a real MCU's timer does not wait for the
+    OS); every spin in this loop is bounded, so the kernel's RT throttling is never needed."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (OSError, AttributeError):
+        return False
 
 
 class RisFrontend:
@@ -76,6 +87,7 @@ class RisFrontend:
 
     # ------------------------------------------------------------------ loop
     def _loop(self) -> None:
+        realtime_priority()
         while self._running:
             now = time.monotonic_ns()
             deadline = self._next_deadline()
@@ -85,13 +97,14 @@ class RisFrontend:
                 readable, _, _ = select.select(fds, [], [], timeout)
             except (OSError, ValueError):
                 readable = []  # a port was unplugged under us: go round again
+            woke = time.monotonic_ns()  # bytes became readable no later than this
             if self._wake_r in readable:
                 os.read(self._wake_r, 4096)
                 self._run_commands()
             for p in self.ports:
                 for fd in p.fds():
                     if fd in readable:
-                        self._receive(p, fd)
+                        self._receive(p, fd, woke)
             self._run_due()
 
     def _run_commands(self) -> None:
@@ -116,9 +129,8 @@ class RisFrontend:
     def _schedule(self, due_ns: int, kind: str, port, payload) -> None:
         heapq.heappush(self._actions, (due_ns, next(self._order), kind, port, payload))
 
-    def _receive(self, port, fd: int) -> None:
+    def _receive(self, port, fd: int, now: int) -> None:
         data = port.read(fd)
-        now = time.monotonic_ns()
         key = id(port)
         if data is None:  # the host went away: a half-received frame is lost
             self._decoders[key].reset()
@@ -140,7 +152,7 @@ class RisFrontend:
             self._current_port = port
             self._pending_errors = []
             for msg in decoder.feed(data[pos:end + 1]):
-                self._schedule(arrival + self.processing_ns, "frame", port, msg)
+                self._schedule(arrival + self.processing_ns, "frame", port, (msg, arrival))
             for err in self._pending_errors:
                 self._schedule(arrival + self.processing_ns, "reject", port, err)
             pos = end + 1
@@ -152,29 +164,32 @@ class RisFrontend:
             self.device.count_bad_frame(err)
 
     def _run_due(self) -> None:
+        """Do what is due, spinning the last stretch to each instant; a timed latch goes first."""
         while True:
             now = time.monotonic_ns()
             latch = self.device.next_due_ns()
             action = self._actions[0][0] if self._actions else None
-            if latch is not None and latch - now <= SPIN_NS and (action is None or latch <= action):
-                while time.monotonic_ns() < latch:
-                    pass
-                now = time.monotonic_ns()
+            # like a timer interrupt on the MCU, a latch close at hand goes before other work
+            latch_next = latch is not None and (action is None or latch - now <= SPIN_NS
+                                                or latch <= action + LATCH_GUARD_NS)
+            due = latch if latch_next else action
+            if due is None or due - now > (SPIN_NS if latch_next else ACTION_SPIN_NS):
+                return
+            while time.monotonic_ns() < due:
+                pass
+            now = time.monotonic_ns()
+            if latch_next:
                 for event in self.device.due(now):
                     for p in self.ports:
                         if p.fds():
                             self._transmit(p, event, now)
                 continue
-            if action is None or action - now > ACTION_SPIN_NS:
-                return
-            while time.monotonic_ns() < action:
-                pass
-            now = time.monotonic_ns()
             _, _, kind, port, payload = heapq.heappop(self._actions)
             if kind == "write":
                 port.write(payload)
             elif kind == "frame":
-                for reply in self.device.handle(payload, now):
+                msg, arrival = payload
+                for reply in self.device.handle(msg, now, arrival):
                     self._transmit(port, reply, now)
             elif kind == "reject":
                 for reply in self.device.reject(payload):
