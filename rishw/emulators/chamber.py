@@ -17,10 +17,14 @@ from rishw.config import Config
 from rishw.emulators.backdoor import BackdoorServer
 from rishw.emulators.clock import DeviceClock
 from rishw.emulators.ports import PtyPort, TcpPort
+from rishw.emulators.positioner import PositionerFrontend
 from rishw.emulators.ris_device import RisDevice
 from rishw.emulators.ris_frontend import RisFrontend
 from rishw.emulators.world import World
 from rishw.errors import ConfigError
+
+
+MOTION_STEP_S = 0.001
 
 
 @dataclass(frozen=True)
@@ -58,11 +62,23 @@ class Chamber:
         self.ris_pty = PtyPort(os.path.join(self.runtime_dir, "ris"))
         self.ris_tcp = TcpPort()
         self.ris = RisFrontend(self.ris_device, [self.ris_pty, self.ris_tcp], s.baud, s.processing_delay_s, s.seed)
+        self.positioner = PositionerFrontend(self.world.axis, PtyPort(os.path.join(self.runtime_dir, "positioner")))
         self.backdoor = BackdoorServer(self._handlers())
         self._timers: list[threading.Timer] = []
+        self._running = threading.Event()
+        self._motion = threading.Thread(target=self._move, name="motion", daemon=True)
+
+    def _move(self) -> None:
+        """The axis moves whether anyone asks or not: 1 kHz physics."""
+        while self._running.is_set():
+            self.world.axis.step()
+            time.sleep(MOTION_STEP_S)
 
     def start(self) -> "Chamber":
+        self._running.set()
+        self._motion.start()
         self.ris.start()
+        self.positioner.start()
         self.backdoor.start()
         return self
 
@@ -70,13 +86,17 @@ class Chamber:
         for timer in self._timers:
             timer.cancel()
         self.backdoor.stop()
+        self.positioner.stop()
         self.ris.stop()
+        self._running.clear()
+        self._motion.join(timeout=2)
         if self._own_dir:
             shutil.rmtree(self.runtime_dir, ignore_errors=True)
 
     def endpoints(self) -> dict:
         return {"ris": self.ris_pty.address, "ris_tcp": self.ris_tcp.address, "ris_baud": self.settings.baud,
-                "backdoor": self.backdoor.address, "pid": os.getpid()}
+                "turntable_serial": self.positioner.port.address, "backdoor": self.backdoor.address,
+                "pid": os.getpid()}
 
     # ------------------------------------------------------------------ backdoor
     def _handlers(self) -> dict:
@@ -130,6 +150,21 @@ class Chamber:
             ris.call(ris.brown_out)
             return {}
 
+        def turntable() -> dict:
+            axis = self.world.axis
+            with axis.lock:
+                return {"position_deg": axis.position, "reading_deg": axis.encoder_deg(), "velocity_deg_s": axis.velocity,
+                        "moving": axis.moving(), "mode": axis.mode, "fault": axis.fault,
+                        "terminal_az_deg": self.world.terminal_az_deg, "host_ns": time.monotonic_ns()}
+
+        def turntable_fault(reason: str = "injected drive fault", jam: bool = False) -> dict:
+            if jam:
+                self.world.axis.jammed = True  # the following error will trip the fault
+            else:
+                self.world.axis.set_fault(reason)
+            return {}
+
         return {"state": state, "latches": latches, "clock": clock, "corrupt": corrupt, "drop_replies": drop_replies,
                 "drop_acks": drop_replies, "delay": delay, "unplug": unplug, "plug": plug, "reset": reset,
+                "turntable": turntable, "turntable_fault": turntable_fault,
                 "ping": lambda: {}}

@@ -1,7 +1,6 @@
 """The emulated chamber's physical world: one truth shared by every emulated instrument.
 
-The RIS controller changes the surface, the turntable (later) turns it, the power meter
-(later) measures what eq. 2 and the link budget give for the true surface, transients
+The RIS controller changes the surface, the turntable turns it, the power meter (later) measures what eq. 2 and the link budget give for the true surface, transients
 included, at the instant of each measurement. Times are host CLOCK_MONOTONIC nanoseconds.
 """
 
@@ -12,13 +11,14 @@ import time
 
 import numpy as np
 
+from rishw.emulators.motion import Axis, MotionLimits
 from rishw.model import Link, Surface, direction
 from rishw.model.transients import SurfaceState, TransientModel
 
 
 class World:
     def __init__(self, surface: Surface | None = None, link: Link | None = None,
-                 transient: TransientModel | None = None) -> None:
+                 transient: TransientModel | None = None, limits: MotionLimits | None = None) -> None:
         self.surface = surface or Surface()
         self.link = link or Link()
         self.transient = transient or TransientModel()
@@ -26,8 +26,16 @@ class World:
         self._state = SurfaceState(self.surface.feed, self.surface.geometry.bits,
                                    np.zeros(self.surface.geometry.shape, dtype=np.uint8), self.transient)
         self.latches: list[dict] = []  # every change of the true surface, for the backdoor
-        self.terminal_az_deg = 0.0  # terminal azimuth relative to the surface (turntable: later)
+        self.axis = Axis(limits)  # the turntable the surface stands on
+        self.terminal_offset_deg = 0.0  # terminal azimuth seen from the surface at turntable angle 0
         self.terminal_el_deg = 0.0
+
+    @property
+    def terminal_az_deg(self) -> float:
+        """The turntable turns the surface under a fixed terminal: a positive turn moves the
+        terminal toward positive azimuth in the surface's frame (the paper's 0 -> 10 deg)."""
+        with self.axis.lock:
+            return self.terminal_offset_deg + self.axis.position
 
     def apply(self, table: np.ndarray, host_ns: int | None = None, source: str = "", **info) -> int:
         """The surface takes `table` at host_ns; returns the number of elements that flip."""

@@ -1,0 +1,142 @@
+"""A positioner controller with the ETS-Lindgren 2090 ASCII command set, on RS-232 (or a pyserial URL).
+
+CR-terminated commands, LF-terminated replies, 9600 8N1 by default. The position is polled as
+fast as the controller answers (`CP?`), each reading stamped with the midpoint of its query's
+round trip: the controller sampled it somewhere in between.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import serial
+
+from rishw.drivers.turntable.base import PositionSample, Turntable, TurntableError, TurntableStatus
+
+SPEED_PRESETS_DEG_S = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 15.0, 20.0)  # S0 .. S7, per the controller's set-up
+
+
+class AsciiPositioner(Turntable):
+    def __init__(self, url: str, baudrate: int = 9600, timeout_s: float = 0.5, poll: bool = True,
+                 speed_presets=SPEED_PRESETS_DEG_S, **limits) -> None:
+        super().__init__(**limits)
+        self.url, self.baudrate, self.timeout_s, self.poll = url, baudrate, timeout_s, poll
+        self.speed_presets = tuple(speed_presets)
+        self.name = f"positioner at {url}"
+        self.port: serial.SerialBase | None = None
+        self._io = threading.Lock()
+        self._running = False
+        self._poller: threading.Thread | None = None
+        self._last: tuple[int, float] | None = None
+
+    def open(self) -> None:
+        try:
+            self.port = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=self.timeout_s)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise TurntableError(f"{self.name}: cannot open the port ({exc}); check the cable and the adapter") from None
+        self.port.reset_input_buffer()
+        self.identity = self.query("*IDN?")
+        self.command("N2")  # one decimal
+        if self.poll:
+            self._running = True
+            self._poller = threading.Thread(target=self._poll, name="positioner-poll", daemon=True)
+            self._poller.start()
+        self.log.info("positioner connected", port=self.url, identity=self.identity)
+
+    def close(self) -> None:
+        self._running = False
+        if self._poller is not None:
+            self._poller.join(timeout=2)
+        if self.port is not None:
+            self.port.close()
+            self.port = None
+
+    # ------------------------------------------------------------------ line protocol
+    def command(self, text: str) -> None:
+        with self._io:
+            self._write(text)
+
+    def query(self, text: str) -> str:
+        with self._io:
+            return self._query(text)[0]
+
+    def _write(self, text: str) -> None:
+        try:
+            self.port.write(text.encode("ascii") + b"\r")
+        except (serial.SerialException, OSError) as exc:
+            raise TurntableError(f"{self.name}: write of {text!r} failed ({exc}); check the cable") from None
+
+    def _query(self, text: str) -> tuple[str, int, int]:
+        self.port.reset_input_buffer()
+        sent = time.monotonic_ns()
+        self._write(text)
+        try:
+            line = self.port.read_until(b"\n")
+        except (serial.SerialException, OSError) as exc:
+            raise TurntableError(f"{self.name}: read failed ({exc}); check the cable") from None
+        received = time.monotonic_ns()
+        if not line.endswith(b"\n"):
+            raise TurntableError(f"{self.name}: no answer to {text!r} within {self.timeout_s:g} s; "
+                                 f"check power, the cable and the baud rate ({self.baudrate})")
+        return line.decode("ascii", "replace").strip(), sent, received
+
+    def _poll(self) -> None:
+        while self._running:
+            try:
+                with self._io:
+                    text, sent, received = self._query("CP?")
+                angle = float(text)
+            except (TurntableError, ValueError) as exc:
+                self.log.warning("positioner poll failed", error=str(exc))
+                time.sleep(0.05)
+                continue
+            t = (sent + received) // 2
+            velocity = None
+            if self._last is not None and t > self._last[0]:
+                velocity = (angle - self._last[1]) / ((t - self._last[0]) / 1e9)
+            self._last = (t, angle)
+            self._publish(PositionSample(t, angle, velocity, received))
+
+    # ------------------------------------------------------------------ interface
+    def _preset_for(self, speed: float) -> int:
+        """The slowest preset at least as fast as asked (or the fastest there is)."""
+        for i, preset in enumerate(self.speed_presets):
+            if preset >= abs(speed) - 1e-9:
+                return i
+        return len(self.speed_presets) - 1
+
+    def move_to(self, angle_deg: float, speed_deg_s: float | None = None) -> None:
+        angle = self.check_angle(angle_deg)
+        if speed_deg_s is not None:
+            self.check_speed(speed_deg_s)
+            self.command(f"S{self._preset_for(speed_deg_s)}")
+        self.command(f"SK {angle:.1f}")
+
+    def run(self, velocity_deg_s: float) -> None:
+        self.check_speed(velocity_deg_s)
+        if velocity_deg_s == 0:
+            return self.stop()
+        self.command(f"S{self._preset_for(velocity_deg_s)}")
+        self.command("CW" if velocity_deg_s > 0 else "CC")
+
+    def stop(self) -> None:
+        if self.port is not None:
+            self.command("ST")
+            self.log.info("turntable stop sent", port=self.url)
+
+    quick_stop = stop  # the controller has one stop
+
+    def set_position(self, angle_deg: float = 0.0) -> None:
+        self.command(f"CP {float(angle_deg):.1f}")
+
+    def fault(self) -> str | None:
+        return None  # the 2090 reports no drive faults over its command set
+
+    def status(self) -> TurntableStatus:
+        with self._io:
+            angle = float(self._query("CP?")[0])
+            moving = self._query("*OPC?")[0] == "0"
+            direction = int(self._query("DIR?")[0])
+        speed = self.speed_presets[int(self.query("S?"))] * direction
+        return TurntableStatus(angle, speed, moving, None, "moving" if moving else "stopped")

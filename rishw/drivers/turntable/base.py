@@ -1,0 +1,172 @@
+"""One interface for every turntable: move, run, stop, a stream of timestamped positions.
+
+Implementations: `cia402.Cia402Turntable` (a servo drive on CANopen) and
+`ascii_positioner.AsciiPositioner` (an ETS-Lindgren-style controller on RS-232). Every
+position carries the CLOCK_MONOTONIC instant at which it was measured, not when it arrived.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections import deque
+from dataclasses import dataclass
+
+import structlog
+
+from rishw.errors import RishwError
+
+log = structlog.get_logger("rishw.drivers.turntable")
+
+
+class TurntableError(RishwError):
+    pass
+
+
+class TurntableLimitError(TurntableError):
+    pass
+
+
+class TurntableFault(TurntableError):
+    pass
+
+
+@dataclass(frozen=True)
+class PositionSample:
+    t_ns: int  # CLOCK_MONOTONIC instant of the measurement
+    angle_deg: float
+    velocity_deg_s: float | None = None
+    received_ns: int = 0  # when the host had it
+
+
+@dataclass(frozen=True)
+class TurntableStatus:
+    angle_deg: float
+    velocity_deg_s: float
+    moving: bool
+    fault: str | None
+    state: str
+
+    def to_json(self) -> dict:
+        return dict(self.__dict__)
+
+
+class Turntable(ABC):
+    """Soft limits are checked here, before anything is sent; the controller has its own too."""
+
+    def __init__(self, min_deg: float = -180.0, max_deg: float = 180.0, max_speed_deg_s: float = 20.0,
+                 history: int = 100_000) -> None:
+        if not min_deg < max_deg:
+            raise TurntableError(f"soft limits min {min_deg} >= max {max_deg}: give min_deg < max_deg")
+        self.min_deg, self.max_deg, self.max_speed_deg_s = min_deg, max_deg, max_speed_deg_s
+        self.samples: deque[PositionSample] = deque(maxlen=history)
+        self._listeners: list = []
+        self._cond = threading.Condition()
+        self.log = log
+
+    # ------------------------------------------------------------------ stream
+    def add_listener(self, fn) -> None:
+        """fn(sample) for every position, on the driver's receiving thread: keep it short."""
+        self._listeners.append(fn)
+
+    def remove_listener(self, fn) -> None:
+        if fn in self._listeners:
+            self._listeners.remove(fn)
+
+    def _publish(self, sample: PositionSample) -> None:
+        with self._cond:
+            self.samples.append(sample)
+            self._cond.notify_all()
+        for fn in list(self._listeners):
+            fn(sample)
+
+    def latest(self, timeout: float = 1.0) -> PositionSample:
+        """The newest sample, waiting up to `timeout` for the first."""
+        with self._cond:
+            if not self.samples and not self._cond.wait_for(lambda: bool(self.samples), timeout):
+                raise TurntableError(f"{self.name}: no position received within {timeout:g} s; check the link")
+            return self.samples[-1]
+
+    def wait_for(self, predicate, timeout: float) -> PositionSample:
+        """Wait until predicate(latest sample) holds; TurntableError on timeout or fault."""
+        deadline = time.monotonic() + timeout
+        while True:
+            sample = self.latest(max(0.0, deadline - time.monotonic()) or 0.001)
+            if predicate(sample):
+                return sample
+            fault = self.fault()
+            if fault:
+                raise TurntableFault(f"{self.name}: drive fault: {fault}")
+            if time.monotonic() >= deadline:
+                raise TurntableError(f"{self.name}: condition not reached within {timeout:g} s "
+                                     f"(at {sample.angle_deg:.3f} deg)")
+            with self._cond:
+                self._cond.wait(0.05)
+
+    def wait_until_stopped(self, timeout: float = 60.0) -> TurntableStatus:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            status = self.status()
+            if status.fault:
+                raise TurntableFault(f"{self.name}: drive fault: {status.fault}")
+            if not status.moving:
+                return status
+            time.sleep(0.02)
+        raise TurntableError(f"{self.name}: still moving after {timeout:g} s")
+
+    # ------------------------------------------------------------------ checks
+    def check_angle(self, angle_deg: float) -> float:
+        if not (isinstance(angle_deg, (int, float)) and self.min_deg <= angle_deg <= self.max_deg):
+            raise TurntableLimitError(f"{self.name}: target {angle_deg} deg is outside the soft limits "
+                                      f"{self.min_deg:g} .. {self.max_deg:g} deg; nothing was sent")
+        return float(angle_deg)
+
+    def check_speed(self, speed: float) -> float:
+        if not (isinstance(speed, (int, float)) and abs(speed) <= self.max_speed_deg_s):
+            raise TurntableLimitError(f"{self.name}: speed {speed} deg/s exceeds the limit of "
+                                      f"{self.max_speed_deg_s:g} deg/s; nothing was sent")
+        return float(speed)
+
+    # ------------------------------------------------------------------ interface
+    name = "turntable"
+
+    def __enter__(self):
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            self.stop()
+        except RishwError as err:
+            self.log.error("turntable stop on exit failed", error=str(err))
+        finally:
+            self.close()
+
+    @abstractmethod
+    def open(self) -> None: ...
+
+    @abstractmethod
+    def close(self) -> None: ...
+
+    @abstractmethod
+    def move_to(self, angle_deg: float, speed_deg_s: float | None = None) -> None: ...
+
+    @abstractmethod
+    def run(self, velocity_deg_s: float) -> None: ...
+
+    @abstractmethod
+    def stop(self) -> None: ...
+
+    @abstractmethod
+    def quick_stop(self) -> None: ...
+
+    @abstractmethod
+    def set_position(self, angle_deg: float = 0.0) -> None:
+        """Relabel (zero) the current position without moving."""
+
+    @abstractmethod
+    def status(self) -> TurntableStatus: ...
+
+    @abstractmethod
+    def fault(self) -> str | None: ...
