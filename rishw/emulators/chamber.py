@@ -17,7 +17,9 @@ from rishw.config import Config
 from rishw.emulators.backdoor import BackdoorServer
 from rishw.emulators.clock import DeviceClock
 from rishw.emulators.ports import PtyPort, TcpPort
+from rishw.emulators.cia402_drive import Cia402Drive
 from rishw.emulators.positioner import PositionerFrontend
+from rishw.emulators.slcan_adapter import SlcanAdapter
 from rishw.emulators.ris_device import RisDevice
 from rishw.emulators.ris_frontend import RisFrontend
 from rishw.emulators.world import World
@@ -25,6 +27,8 @@ from rishw.errors import ConfigError
 
 
 MOTION_STEP_S = 0.001
+CAN_BITRATE = 500_000
+DRIVE_NODE_ID = 5
 
 
 @dataclass(frozen=True)
@@ -63,6 +67,10 @@ class Chamber:
         self.ris_tcp = TcpPort()
         self.ris = RisFrontend(self.ris_device, [self.ris_pty, self.ris_tcp], s.baud, s.processing_delay_s, s.seed)
         self.positioner = PositionerFrontend(self.world.axis, PtyPort(os.path.join(self.runtime_dir, "positioner")))
+        channel = f"rishw-emu-{os.getpid()}-{id(self)}"
+        self.can_adapters = [SlcanAdapter(PtyPort(os.path.join(self.runtime_dir, "can")), channel, CAN_BITRATE),
+                             SlcanAdapter(TcpPort(), channel, CAN_BITRATE)]
+        self.drive = Cia402Drive(self.world.axis, channel, DRIVE_NODE_ID)
         self.backdoor = BackdoorServer(self._handlers())
         self._timers: list[threading.Timer] = []
         self._running = threading.Event()
@@ -79,6 +87,8 @@ class Chamber:
         self._motion.start()
         self.ris.start()
         self.positioner.start()
+        for adapter in self.can_adapters:
+            adapter.start()
         self.backdoor.start()
         return self
 
@@ -87,6 +97,9 @@ class Chamber:
             timer.cancel()
         self.backdoor.stop()
         self.positioner.stop()
+        for adapter in self.can_adapters:
+            adapter.stop()
+        self.drive.stop()
         self.ris.stop()
         self._running.clear()
         self._motion.join(timeout=2)
@@ -95,6 +108,9 @@ class Chamber:
 
     def endpoints(self) -> dict:
         return {"ris": self.ris_pty.address, "ris_tcp": self.ris_tcp.address, "ris_baud": self.settings.baud,
+                "turntable_can": {"interface": "slcan", "channel": self.can_adapters[0].port.address,
+                                  "channel_tcp": self.can_adapters[1].port.address, "bitrate": CAN_BITRATE,
+                                  "node_id": DRIVE_NODE_ID, "counts_per_deg": self.world.axis.limits.counts_per_deg},
                 "turntable_serial": self.positioner.port.address, "backdoor": self.backdoor.address,
                 "pid": os.getpid()}
 
@@ -157,6 +173,18 @@ class Chamber:
                         "moving": axis.moving(), "mode": axis.mode, "fault": axis.fault,
                         "terminal_az_deg": self.world.terminal_az_deg, "host_ns": time.monotonic_ns()}
 
+        def can_faults(drop_to_bus: int = 0, drop_to_host: int = 0, corrupt_from_host: int = 0) -> dict:
+            for adapter in self.can_adapters:
+                adapter.drop_to_bus += int(drop_to_bus)
+                adapter.drop_to_host += int(drop_to_host)
+                adapter.corrupt_from_host += int(corrupt_from_host)
+            return {}
+
+        def drive() -> dict:
+            d = self.drive
+            return {"state": d.state, "mode": d.mode, "error_code": d.error_code, "nmt": d.node.nmt.state,
+                    "consumer": d._consumer, "syncs": d.sync_count}
+
         def turntable_fault(reason: str = "injected drive fault", jam: bool = False) -> dict:
             if jam:
                 self.world.axis.jammed = True  # the following error will trip the fault
@@ -166,5 +194,5 @@ class Chamber:
 
         return {"state": state, "latches": latches, "clock": clock, "corrupt": corrupt, "drop_replies": drop_replies,
                 "drop_acks": drop_replies, "delay": delay, "unplug": unplug, "plug": plug, "reset": reset,
-                "turntable": turntable, "turntable_fault": turntable_fault,
+                "turntable": turntable, "turntable_fault": turntable_fault, "can_faults": can_faults, "drive": drive,
                 "ping": lambda: {}}

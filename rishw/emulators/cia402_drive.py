@@ -1,0 +1,265 @@
+"""A CiA 402 servo drive on CANopen, emulated on canopen's LocalNode.
+
+LocalNode gives the SDO server and the object dictionary; what a slave needs beyond that is
+written here (canopen leaves it to the application, see docs/turntable.md): the 402 state
+machine driven by the controlword (by SDO or RPDO), profile position and profile velocity on
+the World's axis, TPDOs sent on SYNC (transmission types 1-240) with their values refreshed
+from the axis, NMT start/stop/reset with boot-up, the heartbeat producer (0x1017) and a
+heartbeat consumer (0x1016) that quick-stops and faults the drive when the host goes silent.
+Positions are in encoder counts, velocities in counts per second.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import canopen
+from canopen.sdo.exceptions import SdoAbortedError
+
+from rishw import cia402 as p
+from rishw.emulators.motion import Axis
+
+ABORT_RANGE = 0x06090030  # value range of parameter exceeded
+ABORT_STATE = 0x08000022  # data cannot be transferred because of the present device state
+
+
+class Cia402Drive:
+    def __init__(self, axis: Axis, channel: str, node_id: int = 1, clock_offset_us: int = 0) -> None:
+        self.axis = axis
+        self.node_id = node_id
+        self.counts_per_deg = axis.limits.counts_per_deg
+        self.clock_offset_us = clock_offset_us
+        self.network = canopen.Network()
+        self.network.connect(interface="virtual", channel=channel, receive_own_messages=False)
+        self.node = canopen.LocalNode(node_id, p.object_dictionary(node_id))
+        self.network.add_node(self.node)
+        self.lock = threading.RLock()
+        self.state = "SWITCH ON DISABLED"
+        self.mode = 0
+        self.controlword = 0
+        self.error_code = 0
+        self.target_reached = True
+        self.sync_count = 0
+        self.heartbeat_seen_ns: int | None = None
+        self.sample_us = 0
+        self.node.add_write_callback(self._on_write)
+        self.node.add_read_callback(self._on_read)
+        self.network.subscribe(0x80, self._on_sync)
+        self.network.subscribe(0, self._on_nmt)
+        self._consumer: tuple[int, int] | None = None  # (node id, timeout ms)
+        self._running = True
+        self._watch = threading.Thread(target=self._watchdog, name="cia402-watchdog", daemon=True)
+        self._boot()
+        self._watch.start()
+
+    def stop(self) -> None:
+        self._running = False
+        self._watch.join(timeout=2)
+        self.node.nmt.stop_heartbeat()
+        self.network.disconnect()
+
+    # ------------------------------------------------------------------ NMT
+    def _boot(self) -> None:
+        self.node.tpdo.read(from_od=True)
+        self.node.rpdo.read(from_od=True)
+        for rpdo in self.node.rpdo.map.values():
+            rpdo.add_callback(self._on_rpdo)
+        self.node.nmt.state = "INITIALISING"  # boot-up message
+        self.node.nmt.state = "PRE-OPERATIONAL"  # starts the heartbeat from 0x1017
+
+    def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if len(data) < 2 or data[1] not in (0, self.node_id):
+            return
+        command = data[0]
+        if command == 1:  # start: the master may have remapped the PDOs meanwhile
+            self.node.tpdo.read()
+            self.node.rpdo.read()
+            for rpdo in self.node.rpdo.map.values():
+                rpdo.add_callback(self._on_rpdo)
+        elif command in (2, 0x81, 0x82):  # stop, reset node, reset communication
+            with self.lock:
+                if self.state == "OPERATION ENABLED":
+                    self.axis.stop(quick=True)
+                    self.state = "SWITCH ON DISABLED"
+            if command in (0x81, 0x82):
+                self._consumer, self.heartbeat_seen_ns = None, None
+                self.node.nmt.state = "INITIALISING"
+                self.node.nmt.state = "PRE-OPERATIONAL"
+
+    def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        self.heartbeat_seen_ns = time.monotonic_ns()
+
+    def _watchdog(self) -> None:
+        """Heartbeat consumer and fault monitor, every millisecond."""
+        while self._running:
+            time.sleep(0.001)
+            with self.lock:
+                consumer, seen = self._consumer, self.heartbeat_seen_ns
+                if consumer and seen is not None and time.monotonic_ns() - seen > consumer[1] * 1_000_000:
+                    self._fault(0x8130)
+                    self.heartbeat_seen_ns = None  # reported once; a new heartbeat re-arms it
+                if self.axis.fault and self.state not in ("FAULT", "FAULT REACTION ACTIVE"):
+                    self._fault(0x8611 if "following" in self.axis.fault else
+                                0x7320 if "limit" in self.axis.fault else 0xFF00)
+                if self.state == "FAULT REACTION ACTIVE" and not self.axis.moving():
+                    self.state = "FAULT"
+                if self.state == "QUICK STOP ACTIVE" and not self.axis.moving():
+                    self.state = "SWITCH ON DISABLED"
+
+    def _fault(self, code: int) -> None:
+        if self.state in ("FAULT", "FAULT REACTION ACTIVE"):
+            return
+        self.error_code = code
+        self.axis.set_fault(p.ERROR_TEXT.get(code, "drive fault"))
+        self.state = "FAULT REACTION ACTIVE"
+        try:
+            self.node.emcy.send(code, register=0x01)
+        except Exception:  # an EMCY that cannot be sent must not hide the fault itself
+            pass
+
+    # ------------------------------------------------------------------ 402 state machine
+    def _controlword(self, cw: int) -> None:
+        with self.lock:
+            previous, self.controlword = self.controlword, cw
+            s = self.state
+            if s == "FAULT":
+                if cw & p.CW_FAULT_RESET and not previous & p.CW_FAULT_RESET:
+                    self.axis.clear_fault()
+                    self.error_code = 0
+                    self.state = "SWITCH ON DISABLED"
+                return
+            if s == "FAULT REACTION ACTIVE":
+                return
+            command = cw & 0x8F
+            if not cw & p.CW_ENABLE_VOLTAGE:  # disable voltage
+                new = "SWITCH ON DISABLED"
+            elif not cw & p.CW_QUICK_STOP:  # quick stop
+                new = "QUICK STOP ACTIVE" if s == "OPERATION ENABLED" else "SWITCH ON DISABLED"
+            elif command & 0x07 == 0x06:  # shutdown
+                new = "READY TO SWITCH ON" if s != "QUICK STOP ACTIVE" else s
+            elif command & 0x0F == 0x07:  # switch on / disable operation
+                new = "SWITCHED ON" if s in ("READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED") else s
+            elif command & 0x0F == 0x0F:  # enable operation
+                new = "OPERATION ENABLED" if s in ("SWITCHED ON", "OPERATION ENABLED", "QUICK STOP ACTIVE") else s
+                if s == "READY TO SWITCH ON":
+                    new = s
+            else:
+                new = s
+            if s == "OPERATION ENABLED" and new != s:
+                self.axis.stop(quick=new == "QUICK STOP ACTIVE")
+            self.state = new
+            if new != "OPERATION ENABLED":
+                return
+            if cw & p.CW_HALT:
+                self.axis.stop()
+                return
+            if self.mode == p.MODE_PROFILE_POSITION and cw & p.CW_NEW_SET_POINT and not previous & p.CW_NEW_SET_POINT:
+                self._start_position_move()
+            elif self.mode == p.MODE_PROFILE_VELOCITY and previous & p.CW_HALT:
+                self._start_velocity()
+
+    def _start_position_move(self) -> None:
+        target = self._get(p.TARGET_POSITION) / self.counts_per_deg
+        speed = self._get(p.PROFILE_VELOCITY) / self.counts_per_deg
+        try:
+            self.axis.seek(target, speed or None)
+            self.target_reached = False
+        except ValueError:
+            self._fault(0xFF00)
+
+    def _start_velocity(self) -> None:
+        self.axis.run(self._get(p.TARGET_VELOCITY) / self.counts_per_deg)
+
+    def _get(self, index: int, sub: int = 0) -> int:
+        return self.node.sdo[index].raw if sub == 0 else self.node.sdo[index][sub].raw
+
+    def statusword(self) -> int:
+        with self.lock:
+            sw = p.STATE_BITS[self.state] | p.SW_REMOTE
+            if self.state not in ("SWITCH ON DISABLED",):
+                sw |= p.VOLTAGE_ENABLED
+            if self.state in ("SWITCH ON DISABLED", "FAULT", "FAULT REACTION ACTIVE"):
+                sw |= 0x20 if self.state != "SWITCH ON DISABLED" else 0
+            moving = self.axis.moving()
+            if self.mode == p.MODE_PROFILE_POSITION and not moving:
+                self.target_reached = True
+            if (self.mode == p.MODE_PROFILE_POSITION and self.target_reached) or \
+                    (self.mode == p.MODE_PROFILE_VELOCITY and not moving) or self.controlword & p.CW_HALT and not moving:
+                sw |= p.SW_TARGET_REACHED
+            if self.mode == p.MODE_PROFILE_POSITION and self.controlword & p.CW_NEW_SET_POINT:
+                sw |= p.SW_SET_POINT_ACK
+            if self.error_code == 0x8611:
+                sw |= p.SW_FOLLOWING_ERROR
+            return sw
+
+    # ------------------------------------------------------------------ dictionary hooks
+    def _values(self) -> dict[int, int]:
+        with self.axis.lock:
+            position = round(self.axis.encoder_deg() * self.counts_per_deg)
+            velocity = round(self.axis.velocity * self.counts_per_deg)
+        return {p.STATUSWORD: self.statusword(), p.POSITION_ACTUAL: position, p.VELOCITY_ACTUAL: velocity,
+                p.MODES_DISPLAY: self.mode, p.ERROR_CODE: self.error_code, p.SAMPLE_TIME_US: self.sample_us}
+
+    def _on_read(self, index: int, subindex: int, od) -> int | None:
+        if index == p.SAMPLE_TIME_US:
+            return self._now_us()
+        return self._values().get(index)
+
+    def _on_write(self, index: int, subindex: int, od, data: bytes) -> None:
+        value = od.decode_raw(data)
+        if index == p.CONTROLWORD:
+            self._controlword(value)
+        elif index == p.MODES_OF_OPERATION:
+            if value not in (p.MODE_PROFILE_POSITION, p.MODE_PROFILE_VELOCITY):
+                raise SdoAbortedError(ABORT_RANGE)
+            with self.lock:
+                if self.mode != value and self.state == "OPERATION ENABLED":
+                    self.axis.stop()
+                self.mode = value
+        elif index == p.TARGET_POSITION:
+            lo, hi = self._get(p.SOFTWARE_LIMITS, 1), self._get(p.SOFTWARE_LIMITS, 2)
+            if not lo <= value <= hi:
+                raise SdoAbortedError(ABORT_RANGE)
+        elif index == p.TARGET_VELOCITY:
+            with self.lock:
+                if self.state == "OPERATION ENABLED" and self.mode == p.MODE_PROFILE_VELOCITY \
+                        and not self.controlword & p.CW_HALT:
+                    self.axis.run(value / self.counts_per_deg)
+        elif index == p.CONSUMER_HEARTBEAT and subindex == 1:
+            node, ms = (value >> 16) & 0x7F, value & 0xFFFF
+            with self.lock:
+                if self._consumer:
+                    self.network.unsubscribe(0x700 + self._consumer[0], self._on_heartbeat)
+                self._consumer = (node, ms) if node and ms else None
+                self.heartbeat_seen_ns = None
+                if self._consumer:
+                    self.network.subscribe(0x700 + node, self._on_heartbeat)
+
+    def _on_rpdo(self, pdo_map) -> None:
+        """An RPDO arrived: its values are written as if by SDO (LocalNode leaves that to us)."""
+        for var in pdo_map.map:
+            data = bytes(var.get_data())
+            self._on_write(var.index, var.subindex, var.od, data)
+            self.node.data_store.setdefault(var.index, {})[var.subindex] = data
+
+    # ------------------------------------------------------------------ SYNC and TPDOs
+    def _now_us(self) -> int:
+        return (time.monotonic_ns() // 1000 + self.clock_offset_us) & 0xFFFFFFFF
+
+    def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if self.node.nmt.state != "OPERATIONAL":
+            return
+        self.axis.step()
+        self.sample_us = self._now_us()
+        self.sync_count += 1
+        values = self._values()
+        for tpdo in self.node.tpdo.map.values():
+            if not tpdo.enabled or not tpdo.trans_type or not 1 <= tpdo.trans_type <= 240:
+                continue
+            if self.sync_count % tpdo.trans_type:
+                continue
+            for var in tpdo.map:
+                if var.index in values:
+                    var.raw = values[var.index]
+            tpdo.transmit()
