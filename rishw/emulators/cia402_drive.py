@@ -226,6 +226,13 @@ class Cia402Drive:
                 if self.state == "OPERATION ENABLED" and self.mode == p.MODE_PROFILE_VELOCITY \
                         and not self.controlword & p.CW_HALT:
                     self.axis.run(value / self.counts_per_deg)
+        elif index == p.SOFTWARE_LIMITS and subindex in (1, 2):
+            limit = value / self.counts_per_deg
+            with self.axis.lock:
+                if subindex == 1:
+                    self.axis.soft_min_deg = max(limit, self.axis.limits.soft_min_deg)
+                else:
+                    self.axis.soft_max_deg = min(limit, self.axis.limits.soft_max_deg)
         elif index == p.CONSUMER_HEARTBEAT and subindex == 1:
             node, ms = (value >> 16) & 0x7F, value & 0xFFFF
             with self.lock:

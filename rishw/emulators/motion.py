@@ -59,6 +59,8 @@ class Axis:
         self.fault: str | None = None
         self.jammed = False
         self._profile_pos = 0.0  # where the profile says the axis should be (following error)
+        self.soft_min_deg = self.limits.soft_min_deg  # the controller may narrow these (CiA 402 0x607D)
+        self.soft_max_deg = self.limits.soft_max_deg
         self._t = time.monotonic_ns()
         self.on_move = on_move
 
@@ -78,7 +80,7 @@ class Axis:
     def seek(self, target_reading: float, speed: float | None = None) -> None:
         with self.lock:
             target = target_reading - self.offset
-            if not self.limits.soft_min_deg <= target <= self.limits.soft_max_deg:
+            if not self.soft_min_deg <= target <= self.soft_max_deg:
                 raise ValueError(f"target {target_reading:g} deg is beyond the soft limits")
             self.mode, self.target = "position", target
             self.speed = min(abs(speed or self.limits.max_speed_deg_s), self.limits.max_speed_deg_s)
@@ -141,7 +143,7 @@ class Axis:
                 self.position = max(lim.hard_min_deg, min(lim.hard_max_deg, self.position))
                 self._halt("hard limit switch")
             if self.mode == "velocity" and self.speed:
-                room = (lim.soft_max_deg - self.position) if self.speed > 0 else (self.position - lim.soft_min_deg)
+                room = (self.soft_max_deg - self.position) if self.speed > 0 else (self.position - self.soft_min_deg)
                 if v * v / (2 * self.decel) >= room:
                     self.speed = 0.0  # the controller's soft limit: brake so as to stop at it
             if self.mode == "position" and not self.moving():

@@ -9,12 +9,15 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 
 import serial
 
 from rishw.drivers.turntable.base import PositionSample, Turntable, TurntableError, TurntableStatus
 
 SPEED_PRESETS_DEG_S = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 15.0, 20.0)  # S0 .. S7, per the controller's set-up
+# readings come in 0.1 deg steps: velocity is taken over this window, not between two readings
+VELOCITY_WINDOW_NS = 250_000_000
 
 
 class AsciiPositioner(Turntable):
@@ -28,7 +31,7 @@ class AsciiPositioner(Turntable):
         self._io = threading.Lock()
         self._running = False
         self._poller: threading.Thread | None = None
-        self._last: tuple[int, float] | None = None
+        self._recent: deque = deque()  # (t_ns, angle) over the velocity window
 
     def open(self) -> None:
         try:
@@ -92,10 +95,11 @@ class AsciiPositioner(Turntable):
                 time.sleep(0.05)
                 continue
             t = (sent + received) // 2
-            velocity = None
-            if self._last is not None and t > self._last[0]:
-                velocity = (angle - self._last[1]) / ((t - self._last[0]) / 1e9)
-            self._last = (t, angle)
+            self._recent.append((t, angle))
+            while self._recent[0][0] < t - VELOCITY_WINDOW_NS:
+                self._recent.popleft()
+            t0, a0 = self._recent[0]
+            velocity = (angle - a0) / ((t - t0) / 1e9) if t - t0 > VELOCITY_WINDOW_NS // 2 else None
             self._publish(PositionSample(t, angle, velocity, received))
 
     # ------------------------------------------------------------------ interface

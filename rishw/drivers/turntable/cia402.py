@@ -196,21 +196,54 @@ class Cia402Turntable(Turntable):
             raise TurntableError(f"{self.name}: no answer from the drive ({exc}); check the CAN link") from None
 
     def _set_mode(self, node: BaseNode402, mode: int) -> None:
-        if node.sdo[p.MODES_OF_OPERATION].raw != mode:
-            node.sdo[p.MODES_OF_OPERATION].raw = mode  # by SDO: op_mode's setter swallows failures
+        if node.sdo[p.MODES_OF_OPERATION].raw != mode:  # by SDO: op_mode's setter swallows failures
+            self._write_verified(node, {p.MODES_OF_OPERATION: mode})
+
+    def _write_verified(self, node: BaseNode402, values: dict[int, int]) -> None:
+        """Write set-points and read them back: slcan's serial link has no CRC of its own, so a
+        garbled byte can turn into another valid number; one rewrite, then a clear error."""
+        for attempt in range(2):
+            for index, value in values.items():
+                node.sdo[index].raw = value
+            wrong = {hex(i): node.sdo[i].raw for i, v in values.items() if node.sdo[i].raw != v}
+            if not wrong:
+                return
+            self.log.warning("turntable set-point read back wrong, rewriting", drive=self.name, wrong=wrong)
+        raise TurntableError(f"{self.name}: set-points do not read back as written ({wrong}); check the CAN link")
+
+    def _trigger(self, node: BaseNode402, started) -> None:
+        """Controlword new set-point; confirmed by the drive starting (or being at the target)."""
+        for attempt in range(2):
+            node.sdo[p.CONTROLWORD].raw = 0x0F
+            node.sdo[p.CONTROLWORD].raw = 0x0F | p.CW_NEW_SET_POINT | p.CW_CHANGE_IMMEDIATELY
+            node.sdo[p.CONTROLWORD].raw = 0x0F
+            deadline = time.monotonic() + max(0.3, 5 * self.sync_period_s)
+            while time.monotonic() < deadline:
+                if started():
+                    return
+                time.sleep(self.sync_period_s / 2)
+            state = p.state_of(node.sdo[p.STATUSWORD].raw)
+            if state != "OPERATION ENABLED":
+                raise TurntableError(f"{self.name}: the drive left Operation Enabled ({state}) instead of moving")
+            self.log.warning("turntable did not start, triggering again", drive=self.name)
+        raise TurntableError(f"{self.name}: the drive did not start the move; check the CAN link")
 
     def move_to(self, angle_deg: float, speed_deg_s: float | None = None) -> None:
         angle = self.check_angle(angle_deg)
         speed = self.check_speed(speed_deg_s if speed_deg_s is not None else self.max_speed_deg_s)
         node = self._ready()
+        target = round(angle * self.counts_per_deg)
+        before = self.latest().angle_deg
+
+        def started() -> bool:
+            now = self.latest().angle_deg
+            return abs(now - before) > 2 / self.counts_per_deg or abs(now - angle) <= 1 / self.counts_per_deg
 
         def go():
             self._set_mode(node, p.MODE_PROFILE_POSITION)
-            node.sdo[p.PROFILE_VELOCITY].raw = round(abs(speed) * self.counts_per_deg)
-            node.sdo[p.TARGET_POSITION].raw = round(angle * self.counts_per_deg)
-            node.sdo[p.CONTROLWORD].raw = 0x0F
-            node.sdo[p.CONTROLWORD].raw = 0x0F | p.CW_NEW_SET_POINT | p.CW_CHANGE_IMMEDIATELY
-            node.sdo[p.CONTROLWORD].raw = 0x0F
+            self._write_verified(node, {p.PROFILE_VELOCITY: round(abs(speed) * self.counts_per_deg),
+                                        p.TARGET_POSITION: target})
+            self._trigger(node, started)
         self._sdo(go)
 
     def run(self, velocity_deg_s: float) -> None:
@@ -220,7 +253,7 @@ class Cia402Turntable(Turntable):
         def go():
             self._set_mode(node, p.MODE_PROFILE_VELOCITY)
             node.sdo[p.CONTROLWORD].raw = 0x0F
-            node.sdo[p.TARGET_VELOCITY].raw = round(velocity * self.counts_per_deg)
+            self._write_verified(node, {p.TARGET_VELOCITY: round(velocity * self.counts_per_deg)})
         self._sdo(go)
 
     def stop(self) -> None:

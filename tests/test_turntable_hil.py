@@ -1,0 +1,205 @@
+"""Turntables against the emulated chamber in its own process, over the real transports:
+python-can's stock slcan interface on a pty (and TCP) to the emulated CiA 402 drive, and the
+ASCII positioner on a pty."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+from emulator_process import emulator
+from rishw.drivers.turntable import TurntableError, TurntableFault, TurntableLimitError
+from rishw.drivers.turntable.ascii_positioner import AsciiPositioner
+from rishw.drivers.turntable.cia402 import Cia402Turntable
+from rishw.emulators.backdoor import BackdoorClient
+from rishw.emulators.motion import MotionLimits
+
+
+@pytest.fixture
+def chamber():
+    with emulator() as (endpoints, proc):
+        with BackdoorClient(endpoints["backdoor"]) as backdoor:
+            yield endpoints, backdoor
+
+
+def can_turntable(endpoints, channel_key="channel", **kwargs):
+    can = endpoints["turntable_can"]
+    return Cia402Turntable(can[channel_key], bitrate=can["bitrate"], node_id=can["node_id"],
+                           counts_per_deg=can["counts_per_deg"], **kwargs)
+
+
+def trapezoid(t: float, distance: float, speed: float, accel: float) -> float:
+    """Position along a trapezoidal profile at time t after its start (equal accel and decel)."""
+    t_ramp = speed / accel
+    if distance < speed * t_ramp:  # triangular
+        t_ramp = (distance / accel) ** 0.5
+        speed = accel * t_ramp
+    t_total = distance / speed + t_ramp
+    if t <= 0:
+        return 0.0
+    if t < t_ramp:
+        return 0.5 * accel * t * t
+    if t < t_total - t_ramp:
+        return 0.5 * accel * t_ramp ** 2 + speed * (t - t_ramp)
+    if t < t_total:
+        r = t_total - t
+        return distance - 0.5 * accel * r * r
+    return distance
+
+
+def check_move_against_model(tt, start_deg: float, stop_deg: float, speed: float, tolerance_deg: float):
+    samples = []
+    tt.add_listener(samples.append)
+    tt.move_to(stop_deg, speed)
+    tt.wait_for(lambda s: abs(s.angle_deg - stop_deg) < 1e-3, timeout=5)
+    tt.wait_until_stopped(5)
+    tt.remove_listener(samples.append)
+    assert all(b.t_ns > a.t_ns for a, b in zip(samples, samples[1:])), "timestamps strictly increase"
+    moving = [s for s in samples if abs(s.angle_deg - start_deg) > 1e-3]
+    t0 = moving[0].t_ns
+    limits = MotionLimits()
+    # fit the start instant (the first moving sample is somewhere in the first sample period)
+    best = min((max(abs(s.angle_deg - start_deg - trapezoid((s.t_ns - t0) / 1e9 + dt, stop_deg - start_deg, speed,
+                                                        limits.accel_deg_s2)) for s in moving), dt)
+               for dt in [i * 1e-3 for i in range(0, 60)])
+    assert best[0] < tolerance_deg, f"stream departs from the motion model by {best[0]:.3f} deg"
+    mid = [s.velocity_deg_s for s in moving if 0.3 < (s.t_ns - t0) / 1e9 < 0.8 and s.velocity_deg_s is not None]
+    assert mid and all(abs(v - speed) < 0.05 * speed for v in mid)
+    return samples
+
+
+def test_cia402_operation_enabled_and_move(chamber):
+    endpoints, backdoor = chamber
+    with can_turntable(endpoints) as tt:
+        assert tt.status().state == "OPERATION ENABLED"
+        assert backdoor.call("drive")["state"] == "OPERATION ENABLED"
+        samples = check_move_against_model(tt, 0.0, 10.0, 10.0, tolerance_deg=0.1)
+        rate = len(samples) / ((samples[-1].t_ns - samples[0].t_ns) / 1e9)
+        assert 80 < rate < 120, "TPDOs on SYNC at about 100 Hz"
+        assert backdoor.call("turntable")["position_deg"] == pytest.approx(10.0, abs=1e-6)
+        tt.run(-5.0)
+        tt.wait_for(lambda s: s.angle_deg < 9.0, timeout=3)
+        tt.stop()
+        tt.wait_until_stopped(3)
+        assert backdoor.call("turntable")["velocity_deg_s"] == 0
+
+
+def test_cia402_over_tcp_and_soft_limits(chamber):
+    endpoints, backdoor = chamber
+    with can_turntable(endpoints, "channel_tcp", min_deg=-20, max_deg=20) as tt:
+        with pytest.raises(TurntableLimitError, match="outside the soft limits -20 .. 20"):
+            tt.move_to(30)
+        with pytest.raises(TurntableLimitError, match="exceeds the limit"):
+            tt.run(100)
+        assert backdoor.call("drive")["mode"] == 0, "nothing was sent"
+        tt.run(20)  # the drive's own software limit (0x607D, set from ours) stops it at 20 deg
+        tt.wait_until_stopped(5)
+        assert backdoor.call("turntable")["position_deg"] == pytest.approx(20.0, abs=0.05)
+
+
+def test_cia402_fault_mid_move_is_reported_and_cleared(chamber):
+    endpoints, backdoor = chamber
+    with can_turntable(endpoints) as tt:
+        tt.move_to(20, 10)
+        tt.wait_for(lambda s: s.angle_deg > 2.0, timeout=3)
+        backdoor.call("turntable_fault", jam=True)  # a jam: the following error trips the drive
+        with pytest.raises(TurntableFault, match="following error"):
+            tt.wait_until_stopped(5)
+        assert "following error" in tt.fault()
+        tt.stop()  # the caller can always stop
+        with pytest.raises(TurntableFault, match="reset_fault"):
+            tt.move_to(0)
+        tt.reset_fault()
+        assert tt.status().state == "OPERATION ENABLED" and tt.fault() is None
+        tt.move_to(0, 10)
+        tt.wait_until_stopped(5)
+
+
+HOST = textwrap.dedent("""
+    import sys
+    from rishw import logs
+    from rishw.drivers.turntable.cia402 import Cia402Turntable
+    logs.configure()
+    tt = Cia402Turntable(sys.argv[1], node_id=int(sys.argv[2]), counts_per_deg=float(sys.argv[3]))
+    tt.open()
+    tt.run(10.0)
+    tt.wait_for(lambda s: s.angle_deg > 1.0, timeout=5)
+    print("running", flush=True)
+    sys.stdin.read()
+""")
+
+
+def test_killed_host_stops_the_drive_within_two_heartbeats(chamber):
+    endpoints, backdoor = chamber
+    can = endpoints["turntable_can"]
+    host = subprocess.Popen([sys.executable, "-c", HOST, can["channel"], str(can["node_id"]), str(can["counts_per_deg"])],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert host.stdout.readline().strip() == "running"
+        assert backdoor.call("turntable")["velocity_deg_s"] > 9
+        os.kill(host.pid, signal.SIGKILL)
+        killed = time.monotonic_ns()
+        host.wait()
+        while True:
+            state = backdoor.call("turntable")
+            if state["velocity_deg_s"] == 0:
+                break
+            assert state["host_ns"] - killed < 2e9, "the drive kept turning"
+        stopped_after_ms = (state["host_ns"] - killed) / 1e6
+        assert stopped_after_ms <= 2 * 100, f"stopped {stopped_after_ms:.0f} ms after the host died"
+        assert backdoor.call("drive")["error_code"] == 0x8130
+    finally:
+        if host.poll() is None:
+            host.kill()
+
+
+def test_lost_can_frames_recover_or_fail_clearly(chamber):
+    endpoints, backdoor = chamber
+    with can_turntable(endpoints) as tt:
+        backdoor.call("can_faults", drop_to_bus=1)  # an SDO request lost: the SDO client retries
+        tt.move_to(3, 10)
+        tt.wait_until_stopped(5)
+        backdoor.call("can_faults", drop_to_host=1)  # a reply lost
+        tt.move_to(0, 10)
+        tt.wait_until_stopped(5)
+        backdoor.call("can_faults", corrupt_from_host=4)  # garbled ASCII: the adapter refuses it (BEL)
+        tt.move_to(2, 10)
+        tt.wait_until_stopped(5)
+        assert backdoor.call("turntable")["position_deg"] == pytest.approx(2.0, abs=1e-6)
+        backdoor.call("can_faults", drop_to_host=10**9)  # the bus goes silent toward the host
+        deadline = time.monotonic() + 3
+        while tt.lost is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert tt.lost and "heartbeat" in tt.lost
+        with pytest.raises(TurntableError, match="no heartbeat from the drive"):
+            tt.move_to(5)
+
+
+def test_ascii_positioner_move_and_commands(chamber):
+    endpoints, backdoor = chamber
+    with AsciiPositioner(endpoints["turntable_serial"]) as tt:
+        assert tt.identity.startswith("ETS-Lindgren,2090")
+        samples = check_move_against_model(tt, 0.0, 10.0, 10.0, tolerance_deg=0.25)
+        assert len(samples) > 15
+        assert tt.status().angle_deg == pytest.approx(10.0)
+        tt.set_position(0.0)  # relabel: no motion
+        assert tt.query("CP?") == "0.0" and backdoor.call("turntable")["position_deg"] == pytest.approx(10.0)
+        with pytest.raises(TurntableLimitError):
+            tt.move_to(181)
+        tt.command("SK-5")  # the real controllers take SK-5 and SK -5 alike
+        tt.wait_until_stopped(5)
+        assert tt.query("CP?") == "-5.0"
+        tt.command("LL -2")
+        assert tt.query("LL?") == "-2.0"
+        tt.command("SK -10")  # beyond the controller's lower limit: ignored, as the 2090 does
+        assert tt.query("*OPC?") == "1" and tt.query("DIR?") == "0"
+        tt.command("LL -180")
+        tt.run(-3.0)
+        tt.wait_for(lambda s: s.angle_deg < -5.5, timeout=3)
+        tt.stop()
+        tt.wait_until_stopped(3)
+        assert backdoor.call("turntable")["velocity_deg_s"] == 0
