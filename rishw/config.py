@@ -23,6 +23,8 @@ SCHEMA: dict[str, tuple[str, ...]] = {
     "transient": ("switch_time_s", "droop_per_flip", "recovery_s", "margin_min", "margin_max",
                   "unbiased_amplitude", "seed", "enabled"),
     "ris": ("port", "baud", "timeout_s", "retries", "reconnect_s"),
+    "turntable": ("kind", "channel", "interface", "bitrate", "node_id", "counts_per_deg", "port", "baud",
+                  "min_deg", "max_deg", "max_speed_deg_s"),
     "ris_emulator": ("baud", "processing_delay_s", "clock_offset_us", "clock_drift_ppm", "queue_depth", "seed"),
 }
 

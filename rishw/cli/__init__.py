@@ -9,13 +9,14 @@ from rishw.errors import RishwError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from rishw.cli import demo_cmd, emulate_cmd, ris_cmd, simulate_cmd, surface_cmds
+    from rishw.cli import demo_cmd, emulate_cmd, ris_cmd, simulate_cmd, surface_cmds, turntable_cmd
 
     parser = argparse.ArgumentParser(prog="rishw", description="RIS beam-tracking rig: model, plans, instruments.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     surface_cmds.register(sub)
     simulate_cmd.register(sub)
     ris_cmd.register(sub)
+    turntable_cmd.register(sub)
     emulate_cmd.register(sub)
     demo_cmd.register(sub)
     return parser

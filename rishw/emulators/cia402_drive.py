@@ -184,8 +184,7 @@ class Cia402Drive:
             moving = self.axis.moving()
             if self.mode == p.MODE_PROFILE_POSITION and not moving:
                 self.target_reached = True
-            if (self.mode == p.MODE_PROFILE_POSITION and self.target_reached) or \
-                    (self.mode == p.MODE_PROFILE_VELOCITY and not moving) or self.controlword & p.CW_HALT and not moving:
+            if not moving and (self.mode != p.MODE_PROFILE_POSITION or self.target_reached):
                 sw |= p.SW_TARGET_REACHED
             if self.mode == p.MODE_PROFILE_POSITION and self.controlword & p.CW_NEW_SET_POINT:
                 sw |= p.SW_SET_POINT_ACK

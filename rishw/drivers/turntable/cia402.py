@@ -127,6 +127,7 @@ class Cia402Turntable(Turntable):
             try:
                 if self.node is not None and self.lost is None:
                     self.node.sdo[p.CONTROLWORD].raw = 0x07  # disable operation: the axis holds, powered
+                    self.node.sdo[p.CONSUMER_HEARTBEAT][1].raw = 0  # a clean exit is not a dead host
             except (canopen.SdoCommunicationError, canopen.SdoAbortedError, can.CanError):
                 pass
             try:

@@ -1,0 +1,41 @@
+"""`rishw turntable` against the emulated chamber, both controllers."""
+
+import json
+
+import pytest
+
+from emulator_process import emulator
+from rishw.cli import main
+
+
+@pytest.fixture(scope="module")
+def endpoints():
+    with emulator() as (ep, _):
+        yield ep
+
+
+def test_can_status_move_jog(endpoints, capsys):
+    can = endpoints["turntable_can"]
+    base = ["turntable", "--can", can["channel"], "--node-id", str(can["node_id"])]
+    assert main(base + ["status", "--json"]) == 0
+    status = json.loads(capsys.readouterr().out)
+    assert status["state"] == "OPERATION ENABLED" and status["moving"] is False
+    assert main(base + ["move", "--to", "2", "--speed", "10"]) == 0
+    out = capsys.readouterr().out
+    assert "deg/s" in out and out.strip().splitlines()[-1] == "at 2.000 deg"
+    assert main(base + ["jog", "--velocity", "-5", "--for", "0.3"]) == 0
+    capsys.readouterr()
+    assert main(base + ["status", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["angle_deg"] < 2.0
+
+
+def test_serial_and_errors(endpoints, capsys):
+    base = ["turntable", "--serial", endpoints["turntable_serial"]]
+    assert main(base + ["move", "--to", "1"]) == 0
+    assert capsys.readouterr().out.strip().endswith("at 1.000 deg")
+    assert main(base + ["move", "--to", "500"]) == 2
+    assert "outside the soft limits" in capsys.readouterr().err
+    assert main(["turntable", "status"]) == 2
+    assert "no turntable" in capsys.readouterr().err
+    assert main(["turntable", "--can", "/dev/nope", "status"]) == 2
+    assert "cannot open the CAN adapter" in capsys.readouterr().err
