@@ -255,6 +255,11 @@ class Cia402Turntable(Turntable):
             self._set_mode(node, p.MODE_PROFILE_VELOCITY)
             node.sdo[p.CONTROLWORD].raw = 0x0F
             self._write_verified(node, {p.TARGET_VELOCITY: round(velocity * self.counts_per_deg)})
+            deadline = time.monotonic() + max(0.3, 5 * self.sync_period_s)
+            while velocity and self._velocity * velocity <= 0:  # confirmed by the drive turning
+                if time.monotonic() > deadline:
+                    raise TurntableError(f"{self.name}: the drive did not start turning; check the CAN link")
+                time.sleep(self.sync_period_s / 2)
         self._sdo(go)
 
     def stop(self) -> None:
