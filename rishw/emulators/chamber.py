@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import sys
 import tempfile
 import threading
 import time
@@ -19,6 +20,7 @@ from rishw.emulators.clock import DeviceClock
 from rishw.emulators.ports import PtyPort, TcpPort
 from rishw.emulators.cia402_drive import Cia402Drive
 from rishw.emulators.positioner import PositionerFrontend
+from rishw.emulators.powermeter import PowerMeter, PowerMeterServer
 from rishw.emulators.slcan_adapter import SlcanAdapter
 from rishw.emulators.ris_device import RisDevice
 from rishw.emulators.ris_frontend import RisFrontend
@@ -28,6 +30,7 @@ from rishw.errors import ConfigError
 
 MOTION_STEP_S = 0.001
 CAN_BITRATE = 500_000
+GIL_SWITCH_S = 0.0002
 DRIVE_NODE_ID = 5
 
 
@@ -71,6 +74,7 @@ class Chamber:
         self.can_adapters = [SlcanAdapter(PtyPort(os.path.join(self.runtime_dir, "can")), channel, CAN_BITRATE),
                              SlcanAdapter(TcpPort(), channel, CAN_BITRATE)]
         self.drive = Cia402Drive(self.world.axis, channel, DRIVE_NODE_ID)
+        self.powermeter = PowerMeterServer(PowerMeter(self.world, seed=self.settings.seed))
         self.backdoor = BackdoorServer(self._handlers())
         self._timers: list[threading.Timer] = []
         self._running = threading.Event()
@@ -79,16 +83,22 @@ class Chamber:
     def _move(self) -> None:
         """The axis moves whether anyone asks or not: 1 kHz physics."""
         while self._running.is_set():
-            self.world.axis.step()
+            self.world.step_axis()
             time.sleep(MOTION_STEP_S)
 
     def start(self) -> "Chamber":
+        # Several instruments share this process: a short GIL switch interval keeps a thread that
+        # spins toward a deadline from holding up the others (default 5 ms, here 0.2 ms).
+        sys.setswitchinterval(GIL_SWITCH_S)
+        self.world.link.offset_db(self.world.surface)  # the reference pattern, computed before any reading
+        self.powermeter.meter.readings_dbm(time.monotonic_ns(), 4, 1e-3)  # and the first reading's set-up
         self._running.set()
         self._motion.start()
         self.ris.start()
         self.positioner.start()
         for adapter in self.can_adapters:
             adapter.start()
+        self.powermeter.start()
         self.backdoor.start()
         return self
 
@@ -97,6 +107,7 @@ class Chamber:
             timer.cancel()
         self.backdoor.stop()
         self.positioner.stop()
+        self.powermeter.stop()
         for adapter in self.can_adapters:
             adapter.stop()
         self.drive.stop()
@@ -111,7 +122,8 @@ class Chamber:
                 "turntable_can": {"interface": "slcan", "channel": self.can_adapters[0].port.address,
                                   "channel_tcp": self.can_adapters[1].port.address, "bitrate": CAN_BITRATE,
                                   "node_id": DRIVE_NODE_ID, "counts_per_deg": self.world.axis.limits.counts_per_deg},
-                "turntable_serial": self.positioner.port.address, "backdoor": self.backdoor.address,
+                "turntable_serial": self.positioner.port.address, "powermeter": self.powermeter.resource,
+                "backdoor": self.backdoor.address,
                 "pid": os.getpid()}
 
     # ------------------------------------------------------------------ backdoor
@@ -185,6 +197,20 @@ class Chamber:
             return {"state": d.state, "mode": d.mode, "error_code": d.error_code, "nmt": d.node.nmt.state,
                     "consumer": d._consumer, "syncs": d.sync_count}
 
+        def powermeter() -> dict:
+            meter = self.powermeter.meter
+            return {"settings": dict(meter.settings.__dict__), "errors": list(meter.errors),
+                    "level_dbm": self.world.level_db() + self.world.link.offset_db(self.world.surface),
+                    "commands": list(meter.commands)[-50:], "triggers": list(meter.triggers)}
+
+        def powermeter_disconnect() -> dict:
+            self.powermeter.disconnect()
+            return {}
+
+        def powermeter_trigger() -> dict:
+            self.powermeter.meter.external_trigger()
+            return {}
+
         def turntable_fault(reason: str = "injected drive fault", jam: bool = False) -> dict:
             if jam:
                 self.world.axis.jammed = True  # the following error will trip the fault
@@ -195,4 +221,6 @@ class Chamber:
         return {"state": state, "latches": latches, "clock": clock, "corrupt": corrupt, "drop_replies": drop_replies,
                 "drop_acks": drop_replies, "delay": delay, "unplug": unplug, "plug": plug, "reset": reset,
                 "turntable": turntable, "turntable_fault": turntable_fault, "can_faults": can_faults, "drive": drive,
+                "powermeter": powermeter, "powermeter_disconnect": powermeter_disconnect,
+                "powermeter_trigger": powermeter_trigger,
                 "ping": lambda: {}}

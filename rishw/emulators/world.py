@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 
 import numpy as np
 
@@ -29,6 +30,35 @@ class World:
         self.axis = Axis(limits)  # the turntable the surface stands on
         self.terminal_offset_deg = 0.0  # terminal azimuth seen from the surface at turntable angle 0
         self.terminal_el_deg = 0.0
+        self._angles: deque = deque(maxlen=20_000)  # (host_ns, axis position): 20 s at 1 kHz
+
+    def step_axis(self, host_ns: int | None = None) -> None:
+        """Advance the turntable and remember where it was, for measurements of the recent past."""
+        host_ns = time.monotonic_ns() if host_ns is None else host_ns
+        self.axis.step(host_ns)
+        with self.axis.lock:
+            self._angles.append((host_ns, self.axis.position))
+
+    def levels_db(self, times_ns) -> np.ndarray:
+        """Level toward the terminal at each instant (transients included), relative to the
+        broadside peak: steady instants in one vectorised field per table, the rest one by one."""
+        times_ns = np.asarray(times_ns, dtype=np.int64)
+        with self.axis.lock:
+            history = np.array(self._angles, dtype=float) if self._angles else None
+            now_position = self.axis.position
+        if history is None or len(history) < 2:
+            az = np.full(times_ns.shape, now_position)
+        else:
+            az = np.interp(times_ns.astype(float), history[:, 0], history[:, 1])
+        u = direction(az + self.terminal_offset_deg, self.terminal_el_deg).reshape(-1, 3)
+        power = np.empty(len(times_ns))
+        with self.lock:
+            groups, unsettled = self._state.steady_groups(times_ns / 1e9)
+            for table, mask in groups:
+                power[mask] = np.abs(self.surface.field(table, u[mask])) ** 2
+            for i in unsettled:
+                power[i] = np.abs(self.surface.field_of_weights(self._state.weights(times_ns[i] / 1e9), u[i:i + 1])[0]) ** 2
+        return 10 * np.log10(np.maximum(power, 1e-300) / self.surface.reference_power)
 
     @property
     def terminal_az_deg(self) -> float:

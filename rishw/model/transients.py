@@ -86,6 +86,15 @@ class SurfaceState:
     def table_at(self, t_s: float) -> np.ndarray:
         return self._tables[max(0, int(np.searchsorted(self._times, t_s, side="right")) - 1)]
 
+    def steady_groups(self, times_s: np.ndarray):
+        """For many instants: (table, mask) of the settled ones per table in force, and the
+        indices of the unsettled ones, so that steady fields can be computed in one go."""
+        times_s = np.asarray(times_s, dtype=float)
+        index = np.maximum(np.searchsorted(self._times, times_s, side="right") - 1, 0)
+        settled = self.settled_many(times_s)
+        groups = [(self._tables[k], settled & (index == k)) for k in np.unique(index[settled])]
+        return groups, np.flatnonzero(~settled)
+
     def steady_weights(self, table: np.ndarray) -> np.ndarray:
         return self.feed.weights * np.exp(1j * state_phase(table, self.bits))
 
@@ -117,6 +126,24 @@ class SurfaceState:
             phase = self.feed.phase_rad + self._unbiased_phase
             w = np.where(under, self.feed.amplitude * self.model.unbiased_amplitude * np.exp(1j * phase), w)
         return w
+
+    def settled_many(self, times_s: np.ndarray) -> np.ndarray:
+        """settled() for many instants at once (the power meter asks thousands a second)."""
+        times_s = np.asarray(times_s, dtype=float)
+        out = np.ones(times_s.shape, dtype=bool)
+        m = self.model
+        if not m.enabled or not len(times_s) or len(self._times) < 2:
+            return out
+        horizon = max(20 * m.recovery_s, m.switch_time_s)
+        first = max(1, int(np.searchsorted(self._times, times_s.min() - horizon)))
+        droop = np.zeros(times_s.shape)
+        for j in range(first, len(self._times)):
+            age = times_s - self._times[j]
+            after = age >= 0
+            flips = np.count_nonzero(self._tables[j - 1] != self._tables[j])
+            droop += np.where(after, flips * m.droop_per_flip * np.exp(-np.clip(age, 0, None) / m.recovery_s), 0.0)
+            out &= ~(after & (age < m.switch_time_s) & (flips > 0))
+        return out & ~(droop > self._margins.min())
 
     def settled(self, t_s: float) -> bool:
         """True when no switch still disturbs the surface at t_s."""

@@ -1,0 +1,95 @@
+"""The power meter driver (pyvisa, pyvisa-py) against the emulated chamber in its own process."""
+
+import numpy as np
+import pytest
+
+from emulator_process import emulator
+from rishw.drivers.powermeter import PowerMeter, PowerMeterError
+from rishw.drivers.ris import RisController
+from rishw.emulators.backdoor import BackdoorClient
+from rishw.model import Link, Surface
+
+
+@pytest.fixture(scope="module")
+def chamber():
+    with emulator() as (endpoints, proc):
+        with BackdoorClient(endpoints["backdoor"]) as backdoor:
+            yield endpoints, backdoor
+
+
+def test_identity_and_configuration(chamber):
+    endpoints, backdoor = chamber
+    with PowerMeter(endpoints["powermeter"]) as pm:
+        assert pm.identity.startswith("Keysight Technologies,U2044XA")
+        pm.configure(5.8e9, "FAST", aperture_s=1e-3, count=10)
+        assert pm.period_s == pytest.approx(1e-3)
+        assert backdoor.call("powermeter")["settings"]["freq_hz"] == pytest.approx(5.8e9)
+        pm.configure(5.8e9, "NORM", averages=2)
+        assert pm.period_s == pytest.approx(0.1)
+
+
+def test_bad_commands_are_reported_with_their_command(chamber):
+    endpoints, _ = chamber
+    with PowerMeter(endpoints["powermeter"]) as pm:
+        with pytest.raises(PowerMeterError, match=r"'SENS:FREQ 1\.000000E\+00': -222 Data out of range"):
+            pm.configure(1.0)
+        with pytest.raises(PowerMeterError, match=r"refused 'SENS:BOGUS 1': -113 Undefined header"):
+            pm.send("SENS:BOGUS 1")
+        assert pm.errors() == []
+
+
+def test_reading_follows_the_world(chamber):
+    endpoints, backdoor = chamber
+    surface, link = Surface(), Link()
+    with PowerMeter(endpoints["powermeter"]) as pm, RisController(endpoints["ris"]) as ris:
+        pm.configure(5.8e9, "NORM", averages=4)
+        for az in (0.0, 10.0, 25.0):
+            table, _ = surface.synthesize(az)
+            ris.write_table(table)
+            predicted = float(surface.level_db(table, 0.0)) + link.offset_db(surface)  # the terminal is at 0 deg
+            measured = np.mean([pm.read() for _ in range(3)])
+            assert measured == pytest.approx(predicted, abs=0.1), f"table for {az} deg"
+
+
+def test_buffered_stream_with_measurement_timestamps(chamber):
+    endpoints, backdoor = chamber
+    surface = Surface()
+    with PowerMeter(endpoints["powermeter"]) as pm, RisController(endpoints["ris"]) as ris:
+        ris.write_table(surface.synthesize(20.0)[0])
+        pm.configure(5.8e9, "FAST", aperture_s=0.5e-3)
+        acq = pm.acquire(0.3, burst=100)
+        assert len(acq.t_ns) >= 300 and np.all(np.diff(acq.t_ns) > 0)
+        within = np.diff(acq.t_ns)[:99]
+        np.testing.assert_allclose(within, 0.5e6, rtol=1e-9), "readings one aperture apart"
+        assert acq.timestamp_uncertainty_s < 0.01
+        # switch the table during an acquisition: the step in the readings is where the latch was
+        before = backdoor.call("latches")["count"]
+        import threading
+        t = threading.Timer(0.1, lambda: ris.write_table(surface.broadside_table))
+        t.start()
+        acq = pm.acquire(0.25, burst=50)
+        t.join()
+        latch_ns = backdoor.call("latches", since=before)["latches"][-1]["host_ns"]
+        jump = int(np.argmax(np.abs(acq.dbm - acq.dbm[0]) > 3.0))  # the first reading the switch disturbs
+        error_ms = (acq.t_ns[jump] - latch_ns) / 1e6
+        assert abs(error_ms) < 2.0, f"the level changed {error_ms:.2f} ms from the latch, by the timestamps"
+
+
+def test_timeout_and_disconnect_recover(chamber):
+    endpoints, backdoor = chamber
+    with PowerMeter(endpoints["powermeter"], timeout_ms=300) as pm:
+        pm.configure(5.8e9, "FAST", trigger="BUS", count=5)
+        pm.write("INIT")
+        with pytest.raises(PowerMeterError, match="FETC.*VI_ERROR_TMO.*trigger source"):
+            pm._values("FETC?")  # nobody sends *TRG
+        assert pm.query("*IDN?").startswith("Keysight"), "usable after the timeout"
+        backdoor.call("powermeter_disconnect")
+        with pytest.raises(PowerMeterError):
+            pm.query("*IDN?")
+        pm.reconnect()
+        assert pm.query("*OPC?") == "1", "the timed-out measurement was aborted"
+
+
+def test_no_instrument_is_a_clear_error():
+    with pytest.raises(PowerMeterError, match="no answer to \\*IDN\\?.*resource string"):
+        PowerMeter("TCPIP::127.0.0.1::9::SOCKET", timeout_ms=300).open()
