@@ -220,7 +220,10 @@ class PowerMeter:
             # The answer leaves when the burst is complete (its arrival bounds the end from above),
             # and the next burst was armed before that answer left (so its end is bounded by this
             # arrival plus one span): the smaller bound survives a late-noticed answer.
-            ends.append(min(arrived, bound))
+            estimate = min(arrived, bound)
+            if ends:  # and a burst cannot end before the one before it plus its own span
+                estimate = max(estimate, ends[-1] + span_ns)
+            ends.append(estimate)
             bound = arrived + span_ns
             if last:
                 break
