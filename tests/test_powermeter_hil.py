@@ -1,5 +1,9 @@
 """The power meter driver (pyvisa, pyvisa-py) against the emulated chamber in its own process."""
 
+import json
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -51,7 +55,7 @@ def test_reading_follows_the_world(chamber):
             assert measured == pytest.approx(predicted, abs=0.1), f"table for {az} deg"
 
 
-def test_buffered_stream_with_measurement_timestamps(chamber):
+def test_buffered_stream_with_measurement_timestamps(chamber, tmp_path):
     endpoints, backdoor = chamber
     surface = Surface()
     with PowerMeter(endpoints["powermeter"]) as pm, RisController(endpoints["ris"]) as ris:
@@ -62,14 +66,18 @@ def test_buffered_stream_with_measurement_timestamps(chamber):
         within = np.diff(acq.t_ns)[:99]
         np.testing.assert_allclose(within, 0.5e6, rtol=1e-9), "readings one aperture apart"
         assert acq.timestamp_uncertainty_s < 0.01
-        # switch the table during an acquisition: the step in the readings is where the latch was
+        # switch the table during an acquisition, from another process (as the step process will):
+        # the step in the readings is where the latch was
         before = backdoor.call("latches")["count"]
-        import threading
-        t = threading.Timer(0.1, lambda: ris.write_table(surface.broadside_table))
-        t.start()
-        acq = pm.acquire(0.25, burst=50)
-        t.join()
+        table_file = tmp_path / "broadside.json"
+        table_file.write_text(json.dumps({"table": surface.broadside_table.tolist()}))
+        ris.close()
+        writer = subprocess.Popen([sys.executable, "-m", "rishw", "ris", "--port", endpoints["ris"], "write",
+                                   "--table", str(table_file)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        acq = pm.acquire(3.0, burst=50)
+        assert writer.wait(timeout=30) == 0
         latch_ns = backdoor.call("latches", since=before)["latches"][-1]["host_ns"]
+        assert acq.t_ns[0] < latch_ns < acq.t_ns[-1], "the write fell inside the acquisition"
         jump = int(np.argmax(np.abs(acq.dbm - acq.dbm[0]) > 3.0))  # the first reading the switch disturbs
         error_ms = (acq.t_ns[jump] - latch_ns) / 1e6
         assert abs(error_ms) < 2.0, f"the level changed {error_ms:.2f} ms from the latch, by the timestamps"
