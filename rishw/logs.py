@@ -21,6 +21,8 @@ class _CurrentStderr:
 def configure(level: str = "info", json: bool = False, stream=None) -> None:
     processors = [structlog.processors.add_log_level, structlog.processors.TimeStamper(fmt="iso", utc=True)]
     renderer = structlog.processors.JSONRenderer() if json else structlog.dev.ConsoleRenderer(colors=False)
+    logging.basicConfig(level=logging.WARNING, stream=_CurrentStderr(), force=True,
+                        format="%(asctime)s [%(levelname)-7s] %(name)s: %(message)s")  # canopen, pyvisa
     structlog.configure(
         processors=processors + [renderer],
         wrapper_class=structlog.make_filtering_bound_logger(getattr(logging, level.upper())),

@@ -203,3 +203,47 @@ def test_ascii_positioner_move_and_commands(chamber):
         tt.stop()
         tt.wait_until_stopped(3)
         assert backdoor.call("turntable")["velocity_deg_s"] == 0
+
+
+def test_quick_stop_then_move_again(chamber):
+    endpoints, backdoor = chamber
+    with can_turntable(endpoints) as tt:
+        tt.run(10.0)
+        tt.wait_for(lambda s: s.angle_deg > 1.0, timeout=3)
+        tt.quick_stop()
+        tt.wait_until_stopped(3)
+        assert backdoor.call("turntable")["velocity_deg_s"] == 0
+        tt.move_to(0.0, 10.0)  # re-enabled by the driver
+        tt.wait_until_stopped(5)
+        assert backdoor.call("turntable")["position_deg"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_a_plain_canopen_master_drives_it(chamber):
+    """Raw SDO, NMT and the 402 controlword sequence, with no rishw code on the master side."""
+    import canopen
+
+    endpoints, backdoor = chamber
+    can = endpoints["turntable_can"]
+    network = canopen.Network()
+    network.connect(interface="slcan", channel=can["channel"], bitrate=can["bitrate"], sleep_after_open=0)
+    try:
+        node = network.add_node(can["node_id"], canopen.ObjectDictionary())
+        node.sdo.RESPONSE_TIMEOUT = 1.0
+        node.nmt.send_command(0x01)  # start
+        sdo = node.sdo
+        sdo.download(0x6060, 0, bytes([3]))  # profile velocity
+        sdo.download(0x60FF, 0, (5 * can["counts_per_deg"]).to_bytes(4, "little", signed=True))
+        for controlword in (0x06, 0x07, 0x0F):
+            sdo.download(0x6040, 0, controlword.to_bytes(2, "little"))
+        statusword = int.from_bytes(sdo.upload(0x6041, 0), "little")
+        assert statusword & 0x6F == 0x27, "Operation Enabled"
+        deadline = time.monotonic() + 3
+        while backdoor.call("turntable")["velocity_deg_s"] < 4.9:
+            assert time.monotonic() < deadline, "the drive did not turn"
+        sdo.download(0x6040, 0, (0x010F).to_bytes(2, "little"))  # halt
+        while backdoor.call("turntable")["velocity_deg_s"] != 0:
+            assert time.monotonic() < deadline + 3
+        position = int.from_bytes(sdo.upload(0x6064, 0), "little", signed=True)
+        assert position / can["counts_per_deg"] == pytest.approx(backdoor.call("turntable")["reading_deg"], abs=1e-3)
+    finally:
+        network.disconnect()

@@ -32,6 +32,10 @@ def cmd_ris(args) -> None:
     if not url:
         raise ConfigError("no port: give --port URL (a device path, a pty, socket://HOST:PORT) or [ris] port")
     baud = args.baud or settings.get("baud", 115200)
+    for key in ("baud", "retries", "reconnect_s", "timeout_s"):
+        value = settings.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0):
+            raise ConfigError(f"{cfg.sources[('ris', key)]}: {value!r} must be a number >= 0")
     kwargs = {k: settings[k] for k in ("retries", "reconnect_s") if k in settings}
     if "timeout_s" in settings:
         kwargs["timeout_s"] = settings["timeout_s"]

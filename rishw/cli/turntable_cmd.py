@@ -9,6 +9,7 @@ import sys
 import time
 
 from rishw.cli.common import add_surface_flags, load_config, print_json
+from rishw.drivers.turntable import TurntableError, TurntableFault
 from rishw.errors import ConfigError
 
 
@@ -42,6 +43,10 @@ def open_turntable(args, cfg):
 
     s = cfg.section("turntable")
     limits = {k: s[k] for k in ("min_deg", "max_deg", "max_speed_deg_s") if k in s}
+    for key, value in s.items():
+        if key in ("min_deg", "max_deg", "max_speed_deg_s", "bitrate", "node_id", "counts_per_deg", "baud") \
+                and (isinstance(value, bool) or not isinstance(value, (int, float))):
+            raise ConfigError(f"{cfg.sources[('turntable', key)]}: {value!r} must be a number")
     serial_port = args.serial or (s.get("port") if s.get("kind") == "serial" else None)
     can_channel = args.can or (s.get("channel") if s.get("kind", "can") == "can" else None)
     if serial_port and not args.can:
@@ -87,6 +92,13 @@ def cmd_turntable(args) -> None:
             if args.action == "move":
                 tt.move_to(args.to, args.speed)
                 _show(tt, lambda: not tt.status().moving)
+                fault = tt.fault()
+                if fault:
+                    raise TurntableFault(f"{tt.name}: drive fault during the move: {fault}")
+                reached = tt.status().angle_deg
+                if abs(reached - args.to) > 0.05:
+                    raise TurntableError(f"{tt.name}: stopped at {reached:.3f} deg, not at {args.to:g} deg "
+                                         f"(beyond the controller's limits, or stopped by it)")
             else:
                 tt.run(args.velocity)
                 end = time.monotonic() + args.duration if args.duration else float("inf")

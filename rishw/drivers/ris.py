@@ -11,6 +11,7 @@ driver always knows what the surface shows or says that it does not.
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -96,7 +97,7 @@ class RisController:
         self.port: serial.SerialBase | None = None
         self.info: RisInfo | None = None
         self.table: np.ndarray | None = None  # what the surface shows, as far as the host knows
-        self.events: list[fp.Latched] = []  # LATCHED notifications, oldest first
+        self.events: deque[fp.Latched] = deque(maxlen=4096)  # LATCHED notifications, oldest first
         self._decoder = fp.StreamDecoder()
         self._inbox: list[fp.Message] = []
         self._seq = int(time.monotonic_ns() // 1000) & 0xFFFF  # not 0 after every restart of the host
@@ -133,7 +134,12 @@ class RisController:
                                      f"the adapter and that no other program holds the port") from None
         self._decoder.reset()
         self._inbox.clear()
-        self.port.write(fp.DELIMITER)  # ends any partial frame the device may hold
+        try:
+            self.port.write(fp.DELIMITER)  # ends any partial frame the device may hold
+        except (serial.SerialException, OSError) as exc:
+            self.close()
+            raise RisConnectionError(f"RIS controller at {self.url}: the port opened but cannot be written ({exc})") \
+                from None
 
     def _handshake(self) -> None:
         reply = self.request(fp.Info(), fp.InfoReply)
@@ -214,10 +220,11 @@ class RisController:
     def _wait_reply(self, seq: int, timeout: float):
         deadline = time.monotonic() + timeout
         while True:
-            for i, msg in enumerate(self._inbox):
-                if msg.seq == seq and not isinstance(msg, fp.Latched):
-                    return self._inbox.pop(i)
-            self._inbox = [m for m in self._inbox if m.seq != seq or isinstance(m, fp.Latched)]
+            for msg in self._inbox:
+                if msg.seq == seq:
+                    self._inbox.clear()  # anything else is a late duplicate of an answered request
+                    return msg
+            self._inbox.clear()
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return None
@@ -238,7 +245,8 @@ class RisController:
             for msg in self._decoder.feed(data):
                 (self.events if isinstance(msg, fp.Latched) else self._inbox).append(msg)
             if self.events or time.monotonic() >= deadline:
-                events, self.events = self.events, []
+                events = list(self.events)
+                self.events.clear()
                 return events
 
     # ------------------------------------------------------------------ table helpers

@@ -156,7 +156,7 @@ class Cia402Drive:
                 return
             if self.mode == p.MODE_PROFILE_POSITION and cw & p.CW_NEW_SET_POINT and not previous & p.CW_NEW_SET_POINT:
                 self._start_position_move()
-            elif self.mode == p.MODE_PROFILE_VELOCITY and previous & p.CW_HALT:
+            elif self.mode == p.MODE_PROFILE_VELOCITY:  # PV follows 0x60FF whenever enabled and not halted
                 self._start_velocity()
 
     def _start_position_move(self) -> None:
@@ -216,6 +216,9 @@ class Cia402Drive:
                 if self.mode != value and self.state == "OPERATION ENABLED":
                     self.axis.stop()
                 self.mode = value
+                if value == p.MODE_PROFILE_VELOCITY and self.state == "OPERATION ENABLED" \
+                        and not self.controlword & p.CW_HALT:
+                    self._start_velocity()
         elif index == p.TARGET_POSITION:
             lo, hi = self._get(p.SOFTWARE_LIMITS, 1), self._get(p.SOFTWARE_LIMITS, 2)
             if not lo <= value <= hi:

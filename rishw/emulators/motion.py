@@ -45,7 +45,7 @@ class MotionLimits:
 class Axis:
     """One rotary axis. `step(now)` advances it; every other method is a command. Thread-safe."""
 
-    def __init__(self, limits: MotionLimits | None = None, on_move=None) -> None:
+    def __init__(self, limits: MotionLimits | None = None) -> None:
         self.limits = limits or MotionLimits()
         self.lock = threading.RLock()
         self.position = 0.0  # true angle, deg
@@ -62,7 +62,6 @@ class Axis:
         self.soft_min_deg = self.limits.soft_min_deg  # the controller may narrow these (CiA 402 0x607D)
         self.soft_max_deg = self.limits.soft_max_deg
         self._t = time.monotonic_ns()
-        self.on_move = on_move
 
     # ------------------------------------------------------------------ readings
     def encoder_deg(self) -> float:
@@ -114,10 +113,10 @@ class Axis:
 
     # ------------------------------------------------------------------ physics
     def step(self, now_ns: int | None = None) -> None:
-        now_ns = time.monotonic_ns() if now_ns is None else now_ns
-        with self.lock:
+        with self.lock:  # the time is read under the lock: three threads step this axis
+            now_ns = time.monotonic_ns() if now_ns is None else now_ns
             dt = max(0.0, (now_ns - self._t) / 1e9)
-            self._t = now_ns
+            self._t = max(self._t, now_ns)
             if dt == 0:
                 return
             lim = self.limits
@@ -148,8 +147,6 @@ class Axis:
                     self.speed = 0.0  # the controller's soft limit: brake so as to stop at it
             if self.mode == "position" and not self.moving():
                 self._profile_pos = self.position
-        if self.on_move is not None:
-            self.on_move(self.encoder_deg(), self.velocity)
 
     def _halt(self, reason: str) -> None:
         self.fault = self.fault or reason

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import os
-import select
 import socket
 import tty
 
@@ -19,6 +18,7 @@ class PtyPort:
     def __init__(self, link_path: str) -> None:
         self.link_path = link_path
         self.master = self._slave = None
+        self.overruns = 0  # bytes dropped because nobody read the host side
         self.plug()
 
     @property
@@ -62,13 +62,13 @@ class PtyPort:
             return b""
 
     def write(self, data: bytes) -> None:
+        """A UART does not wait: what the host side has no room for is lost (and counted)."""
         if self.plugged:
-            view = memoryview(data)
-            while view:
-                try:
-                    view = view[os.write(self.master, view):]
-                except BlockingIOError:
-                    select.select([], [self.master], [], 0.05)
+            try:
+                written = os.write(self.master, data)
+            except BlockingIOError:
+                written = 0
+            self.overruns += len(data) - written
 
     def close(self) -> None:
         self.unplug()
@@ -146,7 +146,7 @@ class TcpPort:
     def write(self, data: bytes) -> None:
         if self.client is not None:
             try:
-                self.client.setblocking(True)
+                self.client.settimeout(0.5)  # a host that stops reading is dropped, not waited for
                 self.client.sendall(data)
                 self.client.setblocking(False)
             except OSError:

@@ -129,7 +129,11 @@ class PositionerFrontend:
         if cmd == "ST":
             axis.stop()
         elif cmd in ("CW", "CC"):
-            axis.seek(self.upper if cmd == "CW" else self.lower, SPEED_PRESETS_DEG_S[self.speed_index])
+            if axis.fault is None:
+                try:
+                    axis.seek(self.upper if cmd == "CW" else self.lower, SPEED_PRESETS_DEG_S[self.speed_index])
+                except ValueError:
+                    pass  # the limit lies beyond the axis' own: ignored
         elif cmd in ("N1", "N2"):
             self.decimals = 0 if cmd == "N1" else 1
         elif m := re.fullmatch(r"SK" + NUMBER, cmd):
@@ -145,7 +149,10 @@ class PositionerFrontend:
             self.speed_index = int(m.group(1))
         elif m := re.fullmatch(r"(LL|UL)" + NUMBER, cmd):
             value = float(m.group(2))
-            if m.group(1) == "LL" and value < self.upper:
+            lim = axis.limits
+            if not lim.soft_min_deg <= value <= lim.soft_max_deg:
+                pass  # outside what the axis can reach: ignored
+            elif m.group(1) == "LL" and value < self.upper:
                 self.lower = value
             elif m.group(1) == "UL" and value > self.lower:
                 self.upper = value

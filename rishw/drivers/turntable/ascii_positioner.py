@@ -41,6 +41,13 @@ class AsciiPositioner(Turntable):
         self.port.reset_input_buffer()
         self.identity = self.query("*IDN?")
         self.command("N2")  # one decimal
+        # our soft limits become the controller's, so CW, CC and SK stop at them too
+        self.command(f"LL {self.min_deg:.1f}")
+        self.command(f"UL {self.max_deg:.1f}")
+        limits = (self._number("LL?"), self._number("UL?"))
+        if limits != (round(self.min_deg, 1), round(self.max_deg, 1)):
+            raise TurntableError(f"{self.name}: the controller keeps limits {limits}, not {self.min_deg:g} .. "
+                                 f"{self.max_deg:g}; narrow min_deg/max_deg to what it can reach")
         if self.poll:
             self._running = True
             self._poller = threading.Thread(target=self._poll, name="positioner-poll", daemon=True)
@@ -104,17 +111,21 @@ class AsciiPositioner(Turntable):
 
     # ------------------------------------------------------------------ interface
     def _preset_for(self, speed: float) -> int:
-        """The slowest preset at least as fast as asked (or the fastest there is)."""
-        for i, preset in enumerate(self.speed_presets):
-            if preset >= abs(speed) - 1e-9:
-                return i
-        return len(self.speed_presets) - 1
+        """The fastest preset not above the speed asked (never faster than asked or allowed)."""
+        allowed = [i for i, s in enumerate(self.speed_presets) if s <= min(abs(speed), self.max_speed_deg_s) + 1e-9]
+        if not allowed:
+            raise TurntableError(f"{self.name}: no speed preset at or below {abs(speed):g} deg/s "
+                                 f"(presets {self.speed_presets})")
+        chosen = allowed[-1]
+        if abs(self.speed_presets[chosen] - abs(speed)) > 1e-9:
+            self.log.warning("turntable speed preset differs from the speed asked", asked=abs(speed),
+                             preset=self.speed_presets[chosen])
+        return chosen
 
     def move_to(self, angle_deg: float, speed_deg_s: float | None = None) -> None:
         angle = self.check_angle(angle_deg)
-        if speed_deg_s is not None:
-            self.check_speed(speed_deg_s)
-            self.command(f"S{self._preset_for(speed_deg_s)}")
+        speed = self.check_speed(speed_deg_s if speed_deg_s is not None else self.max_speed_deg_s)
+        self.command(f"S{self._preset_for(speed)}")
         self.command(f"SK {angle:.1f}")
 
     def run(self, velocity_deg_s: float) -> None:
@@ -137,10 +148,18 @@ class AsciiPositioner(Turntable):
     def fault(self) -> str | None:
         return None  # the 2090 reports no drive faults over its command set
 
+    def _number(self, query: str) -> float:
+        text = self.query(query)
+        try:
+            return float(text)
+        except ValueError:
+            raise TurntableError(f"{self.name}: answer {text!r} to {query} is not a number; "
+                                 f"check the baud rate and the controller's numeric mode") from None
+
     def status(self) -> TurntableStatus:
-        with self._io:
-            angle = float(self._query("CP?")[0])
-            moving = self._query("*OPC?")[0] == "0"
-            direction = int(self._query("DIR?")[0])
-        speed = self.speed_presets[int(self.query("S?"))] * direction
+        angle = self._number("CP?")
+        moving = self.query("*OPC?") == "0"
+        direction = self._number("DIR?")
+        preset = int(self._number("S?"))
+        speed = self.speed_presets[preset] * direction if 0 <= preset < len(self.speed_presets) else float("nan")
         return TurntableStatus(angle, speed, moving, None, "moving" if moving else "stopped")

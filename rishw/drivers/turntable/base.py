@@ -136,10 +136,15 @@ class Turntable(ABC):
         return self
 
     def __exit__(self, *exc) -> None:
+        """Whatever ended the block, the turntable is told to stop, and the log says so."""
         try:
             self.stop()
-        except RishwError as err:
-            self.log.error("turntable stop on exit failed", error=str(err))
+        except Exception as err:  # noqa: BLE001 - a failed stop must not hide why the block ended
+            self.log.error("turntable stop on exit failed, trying quick stop", drive=self.name, error=str(err))
+            try:
+                self.quick_stop()
+            except Exception as err2:  # noqa: BLE001
+                self.log.critical("turntable could not be stopped: stop it by hand", drive=self.name, error=str(err2))
         finally:
             self.close()
 

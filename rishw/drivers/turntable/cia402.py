@@ -33,7 +33,7 @@ logging.getLogger("canopen.profiles.p402").setLevel(logging.ERROR)
 class Cia402Turntable(Turntable):
     def __init__(self, channel: str, interface: str = "slcan", bitrate: int = 500_000, node_id: int = 1,
                  counts_per_deg: float = 10_000.0, sync_period_s: float = 0.01, heartbeat_ms: int = 100,
-                 drive_heartbeat_ms: int = 100, bus_kwargs: dict | None = None, sdo_timeout_s: float = 0.5,
+                 drive_heartbeat_ms: int = 100, bus_kwargs: dict | None = None, sdo_timeout_s: float = 1.0,
                  **limits) -> None:
         super().__init__(**limits)
         self.channel, self.interface, self.bitrate, self.node_id = channel, interface, bitrate, node_id
@@ -68,15 +68,14 @@ class Cia402Turntable(Turntable):
         node = BaseNode402(self.node_id, p.object_dictionary(self.node_id))
         self.network.add_node(node)
         self.node = node
-        node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s
+        node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s  # generous: a late reply must not pair with the next request
         node.sdo.MAX_RETRIES = 2
         node.TIMEOUT_SWITCH_STATE_SINGLE = 1.0
         node.TIMEOUT_SWITCH_STATE_FINAL = 3.0
         node.TIMEOUT_CHECK_TPDO = 0.5
         try:
             self._bring_up(node)
-        except (canopen.SdoCommunicationError, canopen.SdoAbortedError, canopen.nmt.NmtError, RuntimeError,
-                AssertionError, can.CanError) as exc:
+        except Exception as exc:  # noqa: BLE001 - whatever failed, SYNC and our heartbeat must not go on
             self.close()
             raise TurntableError(f"{self.name}: set-up failed ({type(exc).__name__}: {exc}); check power, "
                                  f"wiring, termination, the bit rate ({self.bitrate}) and the node id") from None
@@ -151,7 +150,7 @@ class Cia402Turntable(Turntable):
             if seen is not None and time.monotonic_ns() - seen > 3 * self.drive_heartbeat_ms * 1_000_000:
                 if self.lost is None:
                     self.lost = f"no heartbeat from the drive for {3 * self.drive_heartbeat_ms} ms"
-                    self.log.error("turntable drive heartbeat lost", drive=self.name)
+                    self._on_loss()
             elif seen is not None and self.lost and "heartbeat" in self.lost:
                 self.lost = None
             try:
@@ -159,7 +158,18 @@ class Cia402Turntable(Turntable):
             except Exception as exc:  # the receive thread died (a malformed frame from the adapter)
                 if self.lost is None:
                     self.lost = f"CAN receive thread failed: {exc}"
-                    self.log.error("turntable CAN receive failed", drive=self.name, error=str(exc))
+                    self._on_loss()
+
+    def _on_loss(self) -> None:
+        """The drive or the bus went quiet: ask for a quick stop, and silence our heartbeat so the
+        drive's consumer trips and it stops itself even if the request never arrives."""
+        self.log.error("turntable drive lost; quick stop and host heartbeat off", drive=self.name, why=self.lost)
+        if self._heartbeat_task is not None:
+            self._heartbeat_task.stop()
+        try:
+            self.node.sdo[p.CONTROLWORD].raw = 0x0B
+        except Exception:  # noqa: BLE001 - the bus may be gone: the heartbeat timeout still stops the drive
+            pass
 
     def _on_position(self, pdo_map) -> None:
         received = time.monotonic_ns()
@@ -186,6 +196,12 @@ class Cia402Turntable(Turntable):
         fault = self.fault()
         if fault:
             raise TurntableFault(f"{self.name}: drive fault: {fault}; clear it with reset_fault()")
+        age = time.monotonic_ns() - self.latest().received_ns
+        if age > 5 * self.sync_period_s * 1e9:
+            raise TurntableError(f"{self.name}: no position from the drive for {age / 1e6:.0f} ms (SYNC or TPDOs "
+                                 f"stopped); check the CAN link")
+        if p.state_of(self._statusword) != "OPERATION ENABLED":  # after a quick stop, for one
+            self.node.state = "OPERATION ENABLED"
         return self.node
 
     def _sdo(self, fn):
@@ -217,8 +233,10 @@ class Cia402Turntable(Turntable):
         for attempt in range(2):
             node.sdo[p.CONTROLWORD].raw = 0x0F
             node.sdo[p.CONTROLWORD].raw = 0x0F | p.CW_NEW_SET_POINT | p.CW_CHANGE_IMMEDIATELY
-            node.sdo[p.CONTROLWORD].raw = 0x0F
             deadline = time.monotonic() + max(0.3, 5 * self.sync_period_s)
+            while not self._statusword & p.SW_SET_POINT_ACK and time.monotonic() < deadline:
+                time.sleep(self.sync_period_s / 2)  # the drive saw the edge (set-point acknowledge)
+            node.sdo[p.CONTROLWORD].raw = 0x0F
             while time.monotonic() < deadline:
                 if started():
                     return
@@ -245,7 +263,7 @@ class Cia402Turntable(Turntable):
             self._write_verified(node, {p.PROFILE_VELOCITY: round(abs(speed) * self.counts_per_deg),
                                         p.TARGET_POSITION: target})
             self._trigger(node, started)
-        self._sdo(go)
+        self._sdo_or_halt(go)
 
     def run(self, velocity_deg_s: float) -> None:
         velocity = self.check_speed(velocity_deg_s)
@@ -253,14 +271,27 @@ class Cia402Turntable(Turntable):
 
         def go():
             self._set_mode(node, p.MODE_PROFILE_VELOCITY)
-            node.sdo[p.CONTROLWORD].raw = 0x0F
+            # the new velocity first, then the halt bit cleared: never a moment at the old set-point
             self._write_verified(node, {p.TARGET_VELOCITY: round(velocity * self.counts_per_deg)})
+            node.sdo[p.CONTROLWORD].raw = 0x0F
             deadline = time.monotonic() + max(0.3, 5 * self.sync_period_s)
             while velocity and self._velocity * velocity <= 0:  # confirmed by the drive turning
                 if time.monotonic() > deadline:
                     raise TurntableError(f"{self.name}: the drive did not start turning; check the CAN link")
                 time.sleep(self.sync_period_s / 2)
-        self._sdo(go)
+        self._sdo_or_halt(go)
+
+    def _sdo_or_halt(self, fn) -> None:
+        """A command that fails half-way may have set the axis moving: halt it before reporting."""
+        try:
+            self._sdo(fn)
+        except TurntableError:
+            try:
+                self.node.sdo[p.CONTROLWORD].raw = 0x0F | p.CW_HALT
+                self.log.warning("turntable halted after a failed command", drive=self.name)
+            except Exception:  # noqa: BLE001 - the original error says what went wrong
+                self.log.error("turntable halt after a failed command failed", drive=self.name)
+            raise
 
     def stop(self) -> None:
         """Decelerate to a stop (halt bit); the drive stays enabled."""
