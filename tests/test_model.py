@@ -137,7 +137,6 @@ def test_coherent_phi0_keeps_mixtures_in_phase(horn_surface):
     s = horn_surface
     old = s.broadside_table
     new_coherent, _ = s.synthesize(10.0, coherent_with=old, coherent_toward=(5.0, 0.0))
-    u = direction(5.0, 0)[None]
     fields = []
     for phi0 in np.linspace(0, 2 * np.pi, 64, endpoint=False):
         new = s.synthesize(10.0, phi0=phi0)[0]

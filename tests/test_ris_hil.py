@@ -7,6 +7,7 @@ ends in a state the host did not command without the host knowing.
 import numpy as np
 import pytest
 
+import firmware_protocol as fp
 from emulator_process import emulator
 from rishw import plans
 from rishw.drivers.ris import RisConnectionError, RisController, RisNakError, RisStateError
@@ -169,6 +170,50 @@ def test_prepared_frames_apply_the_plan(chamber):
         prepared = ris.prepare(plan)
         assert len(prepared.steps) == sum(not s.noop for s in plan.steps)
         for step in prepared.steps:
-            ris.exchange(step.frame, step.seq, __import__("firmware_protocol").Ack, "step")
+            ris.exchange(step.frame, step.seq, fp.Ack, "step")
             assert ris.table_crc() == step.crc
         np.testing.assert_array_equal(true_table(backdoor), plan.final_table())
+
+
+def test_busy_device_is_retried_with_the_same_frame(chamber):
+    endpoints, backdoor = chamber
+    with RisController(endpoints["ris"], timeout_s=0.05) as ris:
+        backdoor.call("busy", n=2)
+        ris.write_table(TABLES[3])
+        host_knows_the_truth(ris, backdoor)
+        assert backdoor.call("state")["counters"]["naks"] == 2
+
+
+def test_tcp_bridge_unplugged_and_back(chamber):
+    endpoints, backdoor = chamber
+    with RisController(endpoints["ris_tcp"], reconnect_s=5.0) as ris:
+        ris.write_table(TABLES[0])
+        backdoor.call("unplug", for_s=0.3)
+        ris.write_table(TABLES[1])
+        host_knows_the_truth(ris, backdoor)
+
+
+def test_brown_out_between_staging_and_latch(chamber):
+    endpoints, backdoor = chamber
+    with RisController(endpoints["ris"]) as ris:
+        ris.write_table(TABLES[0])
+        ris.write_row(3, TABLES[1][3])  # staged only
+        backdoor.call("reset")  # the staged row is lost with the brown-out
+        ris.latch()  # acknowledged: nothing is staged any more
+        assert ris.status().dirty_rows() == []
+        assert ris.table_crc() != ris.crc_of(TABLES[0]), "the surface is all 0 now, and the host can tell"
+        np.testing.assert_array_equal(ris.read_table(), np.zeros((16, 16)))
+        host_knows_the_truth(ris, backdoor)
+
+
+def test_cancel_schedule(chamber):
+    endpoints, backdoor = chamber
+    with RisController(endpoints["ris"]) as ris:
+        ris.write_table(TABLES[0])
+        t = ris.time_us() + 500_000
+        ris.schedule(t, {0: TABLES[1][0]})
+        ris.schedule(t + 1000, {1: TABLES[1][1]})
+        assert ris.status().queue_len == 2
+        assert ris.cancel_schedule().queue_free == ris.info.queue_depth
+        assert ris.poll_events(0.7) == [], "nothing ran"
+        host_knows_the_truth(ris, backdoor)

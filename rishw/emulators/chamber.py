@@ -14,11 +14,12 @@ import threading
 import time
 from dataclasses import dataclass
 
-from rishw.config import Config
+from rishw.config import Config, build
 from rishw.emulators.backdoor import BackdoorServer
 from rishw.emulators.clock import DeviceClock
 from rishw.emulators.ports import PtyPort, TcpPort
 from rishw.emulators.cia402_drive import Cia402Drive
+from rishw.emulators.motion import MotionLimits
 from rishw.emulators.positioner import PositionerFrontend
 from rishw.emulators.powermeter import PowerMeter, PowerMeterServer
 from rishw.emulators.slcan_adapter import SlcanAdapter
@@ -60,7 +61,9 @@ class Chamber:
     def __init__(self, cfg: Config, ris: RisEmulatorSettings | None = None, runtime_dir: str | None = None) -> None:
         self.cfg = cfg
         self.settings = ris or RisEmulatorSettings()
-        self.world = World(cfg.surface, cfg.link, cfg.transient)
+        values = cfg.section("turntable_emulator")
+        limits = build(MotionLimits, values, {k: cfg.sources[("turntable_emulator", k)] for k in values})
+        self.world = World(cfg.surface, cfg.link, cfg.transient, limits)
         self._own_dir = runtime_dir is None
         self.runtime_dir = runtime_dir or tempfile.mkdtemp(prefix="rishw-emu-")
         s = self.settings
@@ -151,6 +154,10 @@ class Chamber:
             ris.call(setattr, ris, "corrupt_bytes", int(n))
             return {}
 
+        def busy(n: int = 1) -> dict:
+            ris.call(setattr, dev, "busy", int(n))
+            return {}
+
         def drop_replies(n: int = 1) -> dict:
             ris.call(setattr, ris, "drop_replies", int(n))
             return {}
@@ -219,7 +226,7 @@ class Chamber:
             return {}
 
         return {"state": state, "latches": latches, "clock": clock, "corrupt": corrupt, "drop_replies": drop_replies,
-                "drop_acks": drop_replies, "delay": delay, "unplug": unplug, "plug": plug, "reset": reset,
+                "drop_acks": drop_replies, "busy": busy, "delay": delay, "unplug": unplug, "plug": plug, "reset": reset,
                 "turntable": turntable, "turntable_fault": turntable_fault, "can_faults": can_faults, "drive": drive,
                 "powermeter": powermeter, "powermeter_disconnect": powermeter_disconnect,
                 "powermeter_trigger": powermeter_trigger,

@@ -39,6 +39,7 @@ class RisDevice:
         self.queue_depth = queue_depth
         self.max_baud = max_baud
         self.reset_cause = fp.RESET_POWER_ON
+        self.busy = 0  # the next requests answered BUSY (a fault through the backdoor)
         self._power_on(clock.epoch_ns, fp.RESET_POWER_ON)
 
     # ------------------------------------------------------------------ state
@@ -95,6 +96,9 @@ class RisDevice:
         if cached is not None and cached[0] == msg:
             self.counters["retransmits"] += 1
             return cached[1]
+        if self.busy:
+            self.busy -= 1
+            return [self._nak(msg.TYPE, fp.NakCode.BUSY, msg.seq)]
         replies = self._execute(msg, host_ns)
         if not (isinstance(replies[0], fp.Nak) and replies[0].code == fp.NakCode.BUSY):
             self.cache[msg.seq] = (msg, replies)
