@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import sys
 import tempfile
 import threading
 import time
@@ -31,7 +30,6 @@ from rishw.errors import ConfigError
 
 MOTION_STEP_S = 0.001
 CAN_BITRATE = 500_000
-GIL_SWITCH_S = 0.0002
 DRIVE_NODE_ID = 5
 
 
@@ -90,9 +88,6 @@ class Chamber:
             time.sleep(MOTION_STEP_S)
 
     def start(self) -> "Chamber":
-        # Several instruments share this process: a short GIL switch interval keeps a thread that
-        # spins toward a deadline from holding up the others (default 5 ms, here 0.2 ms).
-        sys.setswitchinterval(GIL_SWITCH_S)
         self.world.link.offset_db(self.world.surface)  # the reference pattern, computed before any reading
         self.powermeter.meter.readings_dbm(time.monotonic_ns(), 4, 1e-3)  # and the first reading's set-up
         self._running.set()

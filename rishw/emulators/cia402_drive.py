@@ -91,9 +91,9 @@ class Cia402Drive:
         self.heartbeat_seen_ns = time.monotonic_ns()
 
     def _watchdog(self) -> None:
-        """Heartbeat consumer and fault monitor, every millisecond."""
+        """Heartbeat consumer and fault monitor, every 5 ms (a drive's supervision cycle)."""
         while self._running:
-            time.sleep(0.001)
+            time.sleep(0.005)
             with self.lock:
                 consumer, seen = self._consumer, self.heartbeat_seen_ns
                 if consumer and seen is not None and time.monotonic_ns() - seen > consumer[1] * 1_000_000:
