@@ -52,7 +52,12 @@ def throughput(baud: int, frames: int = 400) -> None:
 def latch_accuracy(duration_s: float, drift_ppm: float = 50.0, period_s: float = 0.1) -> None:
     with emulator("--drift-ppm", str(drift_ppm)) as (ep, _), RisController(ep["ris"]) as ris, \
             BackdoorClient(ep["backdoor"]) as backdoor:
-        fit = ris.sync_clock(32)
+        points = []
+        for _ in range(30):  # synchronise first: 3 s of TIME round trips, as a session does before it runs
+            ris.sync_clock(2, fit_from=points)
+            points = list(ris.clock_samples)
+            time.sleep(0.1)
+        fit = ris.sync_clock(2, fit_from=points)
         points = list(ris.clock_samples)
         rows = [np.zeros(16, dtype=np.uint8), np.ones(16, dtype=np.uint8)]
         targets_dev, targets_host_timed, requested_us = [], [], []
