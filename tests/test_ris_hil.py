@@ -83,9 +83,10 @@ def test_late_answers_are_matched_by_seq(chamber):
         host_knows_the_truth(ris, backdoor)
 
 
-def test_unplug_and_replug(chamber):
+@pytest.mark.parametrize("transport", ["ris", "ris_tcp"])
+def test_unplug_and_replug(chamber, transport):
     endpoints, backdoor = chamber
-    with RisController(endpoints["ris"], reconnect_s=5.0) as ris:
+    with RisController(endpoints[transport], reconnect_s=5.0) as ris:
         ris.write_table(TABLES[0])
         backdoor.call("unplug", for_s=0.3)
         ris.write_table(TABLES[1])
@@ -182,15 +183,6 @@ def test_busy_device_is_retried_with_the_same_frame(chamber):
         ris.write_table(TABLES[3])
         host_knows_the_truth(ris, backdoor)
         assert backdoor.call("state")["counters"]["naks"] == 2
-
-
-def test_tcp_bridge_unplugged_and_back(chamber):
-    endpoints, backdoor = chamber
-    with RisController(endpoints["ris_tcp"], reconnect_s=5.0) as ris:
-        ris.write_table(TABLES[0])
-        backdoor.call("unplug", for_s=0.3)
-        ris.write_table(TABLES[1])
-        host_knows_the_truth(ris, backdoor)
 
 
 def test_brown_out_between_staging_and_latch(chamber):

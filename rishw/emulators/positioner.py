@@ -19,21 +19,21 @@ from __future__ import annotations
 
 import heapq
 import itertools
-import os
 import re
-import select
-import threading
 import time
+from collections import deque
 
+from rishw.emulators.loop import SelectLoop
 from rishw.emulators.motion import Axis
 
 SPEED_PRESETS_DEG_S = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 15.0, 20.0)
 NUMBER = r"\s*([+-]?\d+(?:\.\d*)?|[+-]?\.\d+)\s*"
 
 
-class PositionerFrontend:
+class PositionerFrontend(SelectLoop):
     def __init__(self, axis: Axis, port, baud: int = 9600, processing_delay_s: float = 0.005,
                  identity: str = "ETS-Lindgren,2090,EMU0001,3.00") -> None:
+        super().__init__()
         self.axis = axis
         self.port = port
         self.byte_ns = int(10e9 / baud)
@@ -47,35 +47,20 @@ class PositionerFrontend:
         self._actions: list = []
         self._order = itertools.count()
         self._rx_busy = self._tx_busy = 0
-        self._running = False
-        self._wake_r, self._wake_w = os.pipe()
-        self._thread: threading.Thread | None = None
-        self.commands: list[str] = []  # every command received, for the backdoor
+        self.commands: deque[str] = deque(maxlen=1000)  # the latest commands received, for the backdoor
 
     def start(self) -> None:
-        self._running = True
-        self._thread = threading.Thread(target=self._loop, name="positioner", daemon=True)
-        self._thread.start()
+        self.start_threads((self._loop, "positioner"))
 
     def stop(self) -> None:
-        self._running = False
-        os.write(self._wake_w, b"x")
-        if self._thread is not None:
-            self._thread.join(timeout=5)
+        self.stop_threads()
         self.port.close()
-        os.close(self._wake_r)
-        os.close(self._wake_w)
 
     def _loop(self) -> None:
-        while self._running:
+        while self.running:
             now = time.monotonic_ns()
             timeout = max(0.0, (self._actions[0][0] - now) / 1e9) if self._actions else None
-            try:
-                readable, _, _ = select.select([self._wake_r] + self.port.fds(), [], [], timeout)
-            except (OSError, ValueError):
-                readable = []
-            if self._wake_r in readable:
-                os.read(self._wake_r, 4096)
+            readable = self.wait(self.port.fds(), timeout)
             for fd in self.port.fds():
                 if fd in readable:
                     self._receive(self.port.read(fd) or b"", time.monotonic_ns())

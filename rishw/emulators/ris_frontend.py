@@ -13,12 +13,11 @@ import itertools
 import os
 import queue
 import random
-import select
-import threading
 import time
 from concurrent.futures import Future
 
 import firmware_protocol as fp
+from rishw.emulators.loop import SelectLoop
 from rishw.emulators.ris_device import RisDevice
 
 SPIN_NS = 1_500_000  # wake this early for a timed latch, then spin
@@ -36,9 +35,10 @@ def realtime_priority(priority: int = 10) -> bool:
         return False
 
 
-class RisFrontend:
+class RisFrontend(SelectLoop):
     def __init__(self, device: RisDevice, ports: list, baud: int = 115200, processing_delay_s: float = 100e-6,
                  seed: int = 0) -> None:
+        super().__init__()
         self.device = device
         self.ports = ports
         self.baud = baud
@@ -50,12 +50,8 @@ class RisFrontend:
         self._decoders = {id(p): fp.StreamDecoder(on_error=self._bad_frame) for p in ports}
         self._rx_busy = {id(p): 0 for p in ports}
         self._tx_busy = {id(p): 0 for p in ports}
-        self._current_port = None
         self._pending_errors: list = []
         self._commands: queue.Queue = queue.Queue()
-        self._wake_r, self._wake_w = os.pipe()
-        self._running = False
-        self._thread: threading.Thread | None = None
         # faults, set through the backdoor
         self.corrupt_bytes = 0
         self.drop_replies = 0
@@ -64,43 +60,30 @@ class RisFrontend:
 
     # ------------------------------------------------------------------ control (any thread)
     def start(self) -> None:
-        self._running = True
-        self._thread = threading.Thread(target=self._loop, name="ris-frontend", daemon=True)
-        self._thread.start()
+        self.start_threads((self._loop, "ris-frontend"))
 
     def stop(self) -> None:
-        self._running = False
-        os.write(self._wake_w, b"x")
-        if self._thread is not None:
-            self._thread.join(timeout=5)
+        self.stop_threads()
         for p in self.ports:
             p.close()
-        os.close(self._wake_r)
-        os.close(self._wake_w)
 
     def call(self, fn, *args):
         """Run fn(*args) on the front-end's thread (so it never races the device) and return its result."""
         fut: Future = Future()
         self._commands.put((fut, fn, args))
-        os.write(self._wake_w, b"x")
+        self.wake()
         return fut.result(timeout=5)
 
     # ------------------------------------------------------------------ loop
     def _loop(self) -> None:
         realtime_priority()
-        while self._running:
+        while self.running:
             now = time.monotonic_ns()
             deadline = self._next_deadline()
             timeout = None if deadline is None else max(0.0, (deadline - now) / 1e9)
-            fds = [self._wake_r] + [fd for p in self.ports for fd in p.fds()]
-            try:
-                readable, _, _ = select.select(fds, [], [], timeout)
-            except (OSError, ValueError):
-                readable = []  # a port was unplugged under us: go round again
+            readable = self.wait([fd for p in self.ports for fd in p.fds()], timeout)
             woke = time.monotonic_ns()  # bytes became readable no later than this
-            if self._wake_r in readable:
-                os.read(self._wake_r, 4096)
-                self._run_commands()
+            self._run_commands()
             for p in self.ports:
                 for fd in p.fds():
                     if fd in readable:
@@ -149,7 +132,6 @@ class RisFrontend:
             end = data.find(0, pos)
             end = len(data) - 1 if end < 0 else end
             arrival = start + (end + 1) * self.byte_ns
-            self._current_port = port
             self._pending_errors = []
             for msg in decoder.feed(data[pos:end + 1]):
                 self._schedule(arrival + self.processing_ns, "frame", port, (msg, arrival))

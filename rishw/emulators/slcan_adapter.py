@@ -9,21 +9,21 @@ drive sits. Faults: frames dropped in either direction, bytes from the host corr
 
 from __future__ import annotations
 
-import os
 import random
-import select
 import threading
 import time
 
 import can
 
+from rishw.emulators.loop import SelectLoop
 OK, BELL = b"\r", b"\x07"
 BITRATES = {"0": 10_000, "1": 20_000, "2": 50_000, "3": 100_000, "4": 125_000, "5": 250_000, "6": 500_000,
             "7": 750_000, "8": 1_000_000}
 
 
-class SlcanAdapter:
+class SlcanAdapter(SelectLoop):
     def __init__(self, port, channel: str, bitrate: int = 500_000, seed: int = 0) -> None:
+        super().__init__()
         self.port = port
         self.channel = channel
         self.required_bitrate = bitrate  # the bus's rate: an adapter set to another sees only errors
@@ -34,9 +34,6 @@ class SlcanAdapter:
         self._line = bytearray()
         self._write_lock = threading.Lock()
         self._rng = random.Random(seed)
-        self._running = False
-        self._threads: list[threading.Thread] = []
-        self._wake_r, self._wake_w = os.pipe()
         self.drop_to_bus = 0
         self.drop_to_host = 0
         self.corrupt_from_host = 0
@@ -44,21 +41,12 @@ class SlcanAdapter:
         self.frames_to_host = 0
 
     def start(self) -> None:
-        self._running = True
-        for target, name in ((self._serial_loop, "slcan-serial"), (self._bus_loop, "slcan-bus")):
-            thread = threading.Thread(target=target, name=name, daemon=True)
-            thread.start()
-            self._threads.append(thread)
+        self.start_threads((self._serial_loop, "slcan-serial"), (self._bus_loop, "slcan-bus"))
 
     def stop(self) -> None:
-        self._running = False
-        os.write(self._wake_w, b"x")
-        for thread in self._threads:
-            thread.join(timeout=2)
+        self.stop_threads()
         self.bus.shutdown()
         self.port.close()
-        os.close(self._wake_r)
-        os.close(self._wake_w)
 
     # ------------------------------------------------------------------ host side
     def _reply(self, data: bytes) -> None:
@@ -66,11 +54,8 @@ class SlcanAdapter:
             self.port.write(data)
 
     def _serial_loop(self) -> None:
-        while self._running:
-            try:
-                readable, _, _ = select.select([self._wake_r] + self.port.fds(), [], [], 0.5)
-            except (OSError, ValueError):
-                continue
+        while self.running:
+            readable = self.wait(self.port.fds(), 0.5)
             for fd in self.port.fds():
                 if fd in readable:
                     data = self.port.read(fd)
@@ -150,7 +135,7 @@ class SlcanAdapter:
 
     # ------------------------------------------------------------------ bus side
     def _bus_loop(self) -> None:
-        while self._running:
+        while self.running:
             msg = self.bus.recv(timeout=0.1)
             if msg is None or not self.is_open or self.bitrate != self.required_bitrate:
                 continue
