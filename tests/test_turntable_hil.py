@@ -51,7 +51,8 @@ def trapezoid(t: float, distance: float, speed: float, accel: float) -> float:
     return distance
 
 
-def check_move_against_model(tt, start_deg: float, stop_deg: float, speed: float, tolerance_deg: float):
+def check_move_against_model(tt, start_deg: float, stop_deg: float, speed: float, tolerance_deg: float,
+                             velocity_tolerance: float = 0.05):
     samples = []
     tt.add_listener(samples.append)
     tt.move_to(stop_deg, speed)
@@ -68,7 +69,7 @@ def check_move_against_model(tt, start_deg: float, stop_deg: float, speed: float
                for dt in [i * 1e-3 for i in range(0, 60)])
     assert best[0] < tolerance_deg, f"stream departs from the motion model by {best[0]:.3f} deg"
     mid = [s.velocity_deg_s for s in moving if 0.3 < (s.t_ns - t0) / 1e9 < 0.8 and s.velocity_deg_s is not None]
-    assert mid and all(abs(v - speed) < 0.05 * speed for v in mid)
+    assert mid and all(abs(v - speed) < velocity_tolerance * speed for v in mid)
     return samples
 
 
@@ -183,7 +184,8 @@ def test_ascii_positioner_move_and_commands(chamber):
     endpoints, backdoor = chamber
     with AsciiPositioner(endpoints["turntable_serial"]) as tt:
         assert tt.identity.startswith("ETS-Lindgren,2090")
-        samples = check_move_against_model(tt, 0.0, 10.0, 10.0, tolerance_deg=0.25)
+        # 0.1 deg readings over a 250 ms window: velocity to about 5 %
+        samples = check_move_against_model(tt, 0.0, 10.0, 10.0, tolerance_deg=0.25, velocity_tolerance=0.1)
         assert len(samples) > 15
         assert tt.status().angle_deg == pytest.approx(10.0)
         tt.set_position(0.0)  # relabel: no motion

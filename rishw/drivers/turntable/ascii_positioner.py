@@ -32,6 +32,7 @@ class AsciiPositioner(Turntable):
         self._running = False
         self._poller: threading.Thread | None = None
         self._recent: deque = deque()  # (t_ns, angle) over the velocity window
+        self._min_rtt = 10**12
 
     def open(self) -> None:
         try:
@@ -102,11 +103,16 @@ class AsciiPositioner(Turntable):
                 time.sleep(0.05)
                 continue
             t = (sent + received) // 2
-            self._recent.append((t, angle))
-            while self._recent[0][0] < t - VELOCITY_WINDOW_NS:
+            rtt = received - sent
+            self._min_rtt = min(self._min_rtt, rtt)
+            if rtt <= 2 * self._min_rtt + 5_000_000:  # a slow round trip says little about when: not for velocity
+                self._recent.append((t, angle))
+            while self._recent and self._recent[0][0] < t - VELOCITY_WINDOW_NS:
                 self._recent.popleft()
-            t0, a0 = self._recent[0]
-            velocity = (angle - a0) / ((t - t0) / 1e9) if t - t0 > VELOCITY_WINDOW_NS // 2 else None
+            velocity = None
+            if len(self._recent) > 1 and self._recent[-1][0] - self._recent[0][0] > VELOCITY_WINDOW_NS // 2:
+                (t0, a0), (t1, a1) = self._recent[0], self._recent[-1]
+                velocity = (a1 - a0) / ((t1 - t0) / 1e9)
             self._publish(PositionSample(t, angle, velocity, received))
 
     # ------------------------------------------------------------------ interface
