@@ -17,10 +17,12 @@ POSITION_ACTUAL, VELOCITY_ACTUAL = 0x6064, 0x606C
 TARGET_POSITION, PROFILE_VELOCITY, TARGET_VELOCITY = 0x607A, 0x6081, 0x60FF
 PROFILE_ACCEL, PROFILE_DECEL, QUICK_STOP_DECEL = 0x6083, 0x6084, 0x6085
 SOFTWARE_LIMITS, SUPPORTED_MODES, ERROR_CODE = 0x607D, 0x6502, 0x603F
+HOMING_METHOD, HOME_OFFSET = 0x6098, 0x607C
 SAMPLE_TIME_US = 0x2100
 PRODUCER_HEARTBEAT, CONSUMER_HEARTBEAT = 0x1017, 0x1016
 
-MODE_PROFILE_POSITION, MODE_PROFILE_VELOCITY = 1, 3
+MODE_PROFILE_POSITION, MODE_PROFILE_VELOCITY, MODE_HOMING = 1, 3, 6
+HOMING_ON_CURRENT_POSITION = 35  # CiA 402 method 35: the current position is the home position
 
 # controlword bits
 CW_SWITCH_ON, CW_ENABLE_VOLTAGE, CW_QUICK_STOP, CW_ENABLE_OPERATION = 0x01, 0x02, 0x04, 0x08
@@ -28,6 +30,7 @@ CW_NEW_SET_POINT, CW_CHANGE_IMMEDIATELY, CW_FAULT_RESET, CW_HALT = 0x10, 0x20, 0
 
 # statusword: state bits and flags
 SW_TARGET_REACHED, SW_SET_POINT_ACK, SW_FOLLOWING_ERROR, SW_REMOTE = 0x400, 0x1000, 0x2000, 0x200
+SW_HOMING_ATTAINED = 0x1000  # bit 12 in homing mode
 STATE_BITS = {  # state -> statusword bits 0-3, 5, 6 (mask 0x6F)
     "SWITCH ON DISABLED": 0x40,
     "READY TO SWITCH ON": 0x21,
@@ -102,7 +105,9 @@ def object_dictionary(node_id: int) -> ObjectDictionary:
     od.add_object(_var("Profile deceleration", PROFILE_DECEL, 0, odm.UNSIGNED32, "rw", 0))
     od.add_object(_var("Quick stop deceleration", QUICK_STOP_DECEL, 0, odm.UNSIGNED32, "rw", 0))
     od.add_object(_var("Target velocity", TARGET_VELOCITY, 0, odm.INTEGER32, "rw", 0, True))
-    od.add_object(_var("Supported drive modes", SUPPORTED_MODES, 0, odm.UNSIGNED32, "ro", 0x05))  # PP, PV
+    od.add_object(_var("Homing method", HOMING_METHOD, 0, odm.INTEGER8, "rw", HOMING_ON_CURRENT_POSITION))
+    od.add_object(_var("Home offset", HOME_OFFSET, 0, odm.INTEGER32, "rw", 0))
+    od.add_object(_var("Supported drive modes", SUPPORTED_MODES, 0, odm.UNSIGNED32, "ro", 0x25))  # PP, PV, HM
     od.add_object(_var("Sample time", SAMPLE_TIME_US, 0, odm.UNSIGNED32, "ro", 0, True))
     return od
 

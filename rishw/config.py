@@ -23,7 +23,7 @@ SCHEMA: dict[str, tuple[str, ...]] = {
     "transient": ("switch_time_s", "droop_per_flip", "recovery_s", "margin_min", "margin_max",
                   "unbiased_amplitude", "seed", "enabled"),
     "ris": ("port", "baud", "timeout_s", "retries", "reconnect_s"),
-    "turntable": ("kind", "channel", "interface", "bitrate", "node_id", "counts_per_deg", "port", "baud",
+    "turntable": ("kind", "channel", "interface", "bitrate", "node_id", "counts_per_deg", "gear_ratio", "port", "baud",
                   "min_deg", "max_deg", "max_speed_deg_s"),
     "turntable_emulator": ("max_speed_deg_s", "accel_deg_s2", "decel_deg_s2", "quick_stop_decel_deg_s2",
                            "counts_per_deg", "ripple", "ripple_hz", "soft_min_deg", "soft_max_deg", "hard_min_deg",

@@ -14,12 +14,23 @@ def endpoints():
         yield ep
 
 
+def test_status_is_read_only(endpoints, capsys):
+    from rishw.emulators.backdoor import BackdoorClient
+
+    can = endpoints["turntable_can"]
+    with BackdoorClient(endpoints["backdoor"]) as backdoor:
+        before = backdoor.call("drive")["state"]
+        assert main(["turntable", "--can", can["channel"], "--node-id", str(can["node_id"]), "status"]) == 0
+        assert backdoor.call("drive")["state"] == before, "status changed nothing on the drive"
+        assert backdoor.call("drive")["consumer"] is None
+
+
 def test_can_status_move_jog(endpoints, capsys):
     can = endpoints["turntable_can"]
     base = ["turntable", "--can", can["channel"], "--node-id", str(can["node_id"])]
     assert main(base + ["status", "--json"]) == 0
     status = json.loads(capsys.readouterr().out)
-    assert status["state"] == "OPERATION ENABLED" and status["moving"] is False
+    assert status["moving"] is False and status["fault"] is None
     assert main(base + ["move", "--to", "2", "--speed", "10"]) == 0
     out = capsys.readouterr().out
     assert "deg/s" in out and out.strip().splitlines()[-1] == "at 2.000 deg"

@@ -249,3 +249,41 @@ def test_a_plain_canopen_master_drives_it(chamber):
         assert position / can["counts_per_deg"] == pytest.approx(backdoor.call("turntable")["reading_deg"], abs=1e-3)
     finally:
         network.disconnect()
+
+
+def test_cia402_zeroing_and_gear_ratio(chamber):
+    endpoints, backdoor = chamber
+    can = endpoints["turntable_can"]
+    # the same drive described as a 100-count-per-degree motor encoder behind a 100:1 gear
+    with Cia402Turntable(can["channel"], node_id=can["node_id"], counts_per_deg=can["counts_per_deg"] / 100,
+                         gear_ratio=100) as tt:
+        tt.move_to(3.0, 10.0)
+        tt.wait_until_stopped(5)
+        assert backdoor.call("turntable")["position_deg"] == pytest.approx(3.0, abs=1e-6)
+        tt.set_position(0.0)  # homing method 35: here is zero now, no motion
+        assert tt.latest().angle_deg == pytest.approx(0.0, abs=1e-3)
+        assert backdoor.call("turntable")["position_deg"] == pytest.approx(3.0, abs=1e-6)
+        tt.move_to(1.0, 10.0)
+        tt.wait_until_stopped(5)
+        assert backdoor.call("turntable")["position_deg"] == pytest.approx(4.0, abs=1e-6)
+
+
+def test_hard_limit_faults_and_nmt_reset_boots_again(chamber, capsys):
+    endpoints, backdoor = chamber
+    with can_turntable(endpoints, min_deg=-179, max_deg=179) as tt:
+        backdoor.call("turntable_fault", reason="hard limit switch")  # as the limit switch would
+        deadline = time.monotonic() + 3
+        while tt.fault() is None:
+            assert time.monotonic() < deadline, "the fault was not reported"
+            time.sleep(0.01)
+        assert "0x7320" in tt.fault() and backdoor.call("drive")["error_code"] == 0x7320
+        tt.reset_fault()
+        assert tt.status().state == "OPERATION ENABLED"
+        seen = []
+        tt.network.subscribe(0x700 + tt.node_id, lambda can_id, data, ts: seen.append(data[0]))
+        tt.node.nmt.state = "RESET COMMUNICATION"  # the drive boots again: boot-up, then heartbeats
+        deadline = time.monotonic() + 2
+        while not (0 in seen and 0x7F in seen[seen.index(0):]):
+            assert time.monotonic() < deadline, f"no boot-up then pre-operational heartbeat: {seen}"
+            time.sleep(0.01)
+        assert backdoor.call("drive")["nmt"] == "PRE-OPERATIONAL"

@@ -37,14 +37,14 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_turntable)
 
 
-def open_turntable(args, cfg):
+def open_turntable(args, cfg, enable: bool = True):
     from rishw.drivers.turntable.ascii_positioner import AsciiPositioner
     from rishw.drivers.turntable.cia402 import Cia402Turntable
 
     s = cfg.section("turntable")
     limits = {k: s[k] for k in ("min_deg", "max_deg", "max_speed_deg_s") if k in s}
     for key, value in s.items():
-        if key in ("min_deg", "max_deg", "max_speed_deg_s", "bitrate", "node_id", "counts_per_deg", "baud") \
+        if key in ("min_deg", "max_deg", "max_speed_deg_s", "bitrate", "node_id", "counts_per_deg", "gear_ratio", "baud") \
                 and (isinstance(value, bool) or not isinstance(value, (int, float))):
             raise ConfigError(f"{cfg.sources[('turntable', key)]}: {value!r} must be a number")
     serial_port = args.serial or (s.get("port") if s.get("kind") == "serial" else None)
@@ -54,7 +54,8 @@ def open_turntable(args, cfg):
     if can_channel:
         return Cia402Turntable(can_channel, args.interface or s.get("interface", "slcan"),
                                args.bitrate or s.get("bitrate", 500_000), args.node_id or s.get("node_id", 1),
-                               args.counts_per_deg or s.get("counts_per_deg", 10_000), **limits)
+                               args.counts_per_deg or s.get("counts_per_deg", 10_000), s.get("gear_ratio", 1.0),
+                               enable=enable, **limits)
     raise ConfigError("no turntable: give --can CHANNEL or --serial PORT, or [turntable] in the config")
 
 
@@ -74,16 +75,21 @@ def _show(tt, until) -> None:
 
 def cmd_turntable(args) -> None:
     cfg = load_config(args)
-    with open_turntable(args, cfg) as tt:  # leaving the block stops the turntable, whatever happened
-        if args.action == "status":
+    if args.action == "status":  # read only: it neither enables nor stops a table someone else drives
+        tt = open_turntable(args, cfg, enable=False)
+        tt.open()
+        try:
             status = tt.status()
-            if args.json:
-                print_json(status.to_json())
-            else:
-                print(f"{status.angle_deg:.3f} deg, {status.velocity_deg_s:.3f} deg/s, "
-                      f"{'moving' if status.moving else 'stopped'}, {status.state}"
-                      + (f", FAULT: {status.fault}" if status.fault else ""))
-            return
+        finally:
+            tt.close()
+        if args.json:
+            print_json(status.to_json())
+        else:
+            print(f"{status.angle_deg:.3f} deg, {status.velocity_deg_s:.3f} deg/s, "
+                  f"{'moving' if status.moving else 'stopped'}, {status.state}"
+                  + (f", FAULT: {status.fault}" if status.fault else ""))
+        return
+    with open_turntable(args, cfg) as tt:  # leaving the block stops the turntable, whatever happened
         if args.action == "stop":
             tt.stop()
             print("stop sent")

@@ -40,6 +40,7 @@ class Cia402Drive:
         self.controlword = 0
         self.error_code = 0
         self.target_reached = True
+        self.homed = False
         self.sync_count = 0
         self.heartbeat_seen_ns: int | None = None
         self.sample_us = 0
@@ -156,6 +157,8 @@ class Cia402Drive:
                 return
             if self.mode == p.MODE_PROFILE_POSITION and cw & p.CW_NEW_SET_POINT and not previous & p.CW_NEW_SET_POINT:
                 self._start_position_move()
+            elif self.mode == p.MODE_HOMING and cw & p.CW_NEW_SET_POINT and not previous & p.CW_NEW_SET_POINT:
+                self._home()
             elif self.mode == p.MODE_PROFILE_VELOCITY:  # PV follows 0x60FF whenever enabled and not halted
                 self._start_velocity()
 
@@ -167,6 +170,15 @@ class Cia402Drive:
             self.target_reached = False
         except ValueError:
             self._fault(0xFF00)
+
+    def _home(self) -> None:
+        """Homing method 35 only: the axis stands where it is and that position becomes the home offset."""
+        self.homed = False
+        if self._get(p.HOMING_METHOD) != p.HOMING_ON_CURRENT_POSITION or self.axis.moving():
+            self._fault(0xFF00)
+            return
+        self.axis.relabel(self._get(p.HOME_OFFSET) / self.counts_per_deg)
+        self.homed = True
 
     def _start_velocity(self) -> None:
         self.axis.run(self._get(p.TARGET_VELOCITY) / self.counts_per_deg)
@@ -188,6 +200,8 @@ class Cia402Drive:
                 sw |= p.SW_TARGET_REACHED
             if self.mode == p.MODE_PROFILE_POSITION and self.controlword & p.CW_NEW_SET_POINT:
                 sw |= p.SW_SET_POINT_ACK
+            if self.mode == p.MODE_HOMING and self.homed:
+                sw |= p.SW_HOMING_ATTAINED
             if self.error_code == 0x8611:
                 sw |= p.SW_FOLLOWING_ERROR
             return sw
@@ -210,7 +224,7 @@ class Cia402Drive:
         if index == p.CONTROLWORD:
             self._controlword(value)
         elif index == p.MODES_OF_OPERATION:
-            if value not in (p.MODE_PROFILE_POSITION, p.MODE_PROFILE_VELOCITY):
+            if value not in (p.MODE_PROFILE_POSITION, p.MODE_PROFILE_VELOCITY, p.MODE_HOMING):
                 raise SdoAbortedError(ABORT_RANGE)
             with self.lock:
                 if self.mode != value and self.state == "OPERATION ENABLED":

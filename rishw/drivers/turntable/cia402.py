@@ -32,17 +32,22 @@ logging.getLogger("canopen.profiles.p402").setLevel(logging.ERROR)
 
 class Cia402Turntable(Turntable):
     def __init__(self, channel: str, interface: str = "slcan", bitrate: int = 500_000, node_id: int = 1,
-                 counts_per_deg: float = 10_000.0, sync_period_s: float = 0.01, heartbeat_ms: int = 100,
+                 counts_per_deg: float = 10_000.0, gear_ratio: float = 1.0, sync_period_s: float = 0.01,
+                 heartbeat_ms: int = 100,
                  drive_heartbeat_ms: int = 100, bus_kwargs: dict | None = None, sdo_timeout_s: float = 1.0,
-                 **limits) -> None:
+                 enable: bool = True, **limits) -> None:
         super().__init__(**limits)
         self.channel, self.interface, self.bitrate, self.node_id = channel, interface, bitrate, node_id
-        self.counts_per_deg = float(counts_per_deg)
+        # counts_per_deg at the motor's encoder, gear_ratio motor turns per table turn: counts per table degree
+        if not (counts_per_deg > 0 and gear_ratio > 0):
+            raise TurntableError(f"counts_per_deg={counts_per_deg!r}, gear_ratio={gear_ratio!r}: both must be > 0")
+        self.counts_per_deg = float(counts_per_deg) * float(gear_ratio)
         self.sync_period_s, self.heartbeat_ms, self.drive_heartbeat_ms = sync_period_s, heartbeat_ms, drive_heartbeat_ms
         self.bus_kwargs = dict(bus_kwargs or {})
         if interface == "slcan":
             self.bus_kwargs.setdefault("sleep_after_open", 0)
         self.sdo_timeout_s = sdo_timeout_s
+        self.enable = enable  # False: watch only (no Operation Enabled, no heartbeat consumer, nothing on close)
         self.name = f"CiA 402 drive {node_id} on {interface} {channel}"
         self.network: canopen.Network | None = None
         self.node: BaseNode402 | None = None
@@ -89,8 +94,9 @@ class Cia402Turntable(Turntable):
         node.nmt.state = "PRE-OPERATIONAL"
         node.nmt.wait_for_heartbeat(timeout=max(2.0, 3 * self.drive_heartbeat_ms / 1000))
         node.sdo[p.PRODUCER_HEARTBEAT].raw = self.drive_heartbeat_ms
-        self._heartbeat_task = self.network.send_periodic(0x700 + HOST_NODE_ID, [0x05], self.heartbeat_ms / 1000)
-        node.sdo[p.CONSUMER_HEARTBEAT][1].raw = (HOST_NODE_ID << 16) | int(self.heartbeat_ms * 1.5)
+        if self.enable:
+            self._heartbeat_task = self.network.send_periodic(0x700 + HOST_NODE_ID, [0x05], self.heartbeat_ms / 1000)
+            node.sdo[p.CONSUMER_HEARTBEAT][1].raw = (HOST_NODE_ID << 16) | int(self.heartbeat_ms * 1.5)
         node.sdo[p.SOFTWARE_LIMITS][1].raw = round(self.min_deg * self.counts_per_deg)
         node.sdo[p.SOFTWARE_LIMITS][2].raw = round(self.max_deg * self.counts_per_deg)
         node.tpdo.read()
@@ -107,6 +113,7 @@ class Cia402Turntable(Turntable):
         for rpdo in node.rpdo.map.values():
             rpdo.enabled = False
         node.pdo.save()
+        node.emcy.add_callback(self._on_emcy)
         node.tpdo[1].add_callback(self._on_position)
         node.tpdo[2].add_callback(self._on_status)
         node.setup_402_state_machine(read_pdos=False)
@@ -114,6 +121,8 @@ class Cia402Turntable(Turntable):
         self.network.sync.start(self.sync_period_s)
         if node.tpdo[2].wait_for_reception(1.0) is None:
             raise RuntimeError("no TPDO after NMT start and SYNC")
+        if not self.enable:
+            return
         if node.state == "FAULT":
             self.reset_fault()
         node.state = "OPERATION ENABLED"
@@ -124,7 +133,7 @@ class Cia402Turntable(Turntable):
             self._watchdog.join(timeout=2)
         if self.network is not None:
             try:
-                if self.node is not None and self.lost is None:
+                if self.node is not None and self.lost is None and self.enable:
                     self.node.sdo[p.CONTROLWORD].raw = 0x07  # disable operation: the axis holds, powered
                     self.node.sdo[p.CONSUMER_HEARTBEAT][1].raw = 0  # a clean exit is not a dead host
             except (canopen.SdoCommunicationError, canopen.SdoAbortedError, can.CanError):
@@ -182,6 +191,10 @@ class Cia402Turntable(Turntable):
         while received - t > 2**31 * 1000:
             t += 2**32 * 1000
         self._publish(PositionSample(int(t), counts / self.counts_per_deg, self._velocity, received))
+
+    def _on_emcy(self, emcy) -> None:
+        self.log.error("turntable drive emergency", drive=self.name, code=f"0x{emcy.code:04X}",
+                       meaning=p.ERROR_TEXT.get(emcy.code, "drive fault"))
 
     def _on_status(self, pdo_map) -> None:
         self._statusword = pdo_map[p.STATUSWORD].raw
@@ -307,8 +320,25 @@ class Cia402Turntable(Turntable):
         self.log.warning("turntable quick stop sent", drive=self.name)
 
     def set_position(self, angle_deg: float = 0.0) -> None:
-        raise TurntableError(f"{self.name}: relabelling needs the drive's homing (method 35), "
-                             f"which this driver does not run yet; zero the encoder on the drive")
+        """Relabel the current position by homing method 35 (home on the current position)."""
+        node = self._ready()
+        if self.status().moving:
+            raise TurntableError(f"{self.name}: zeroing needs the table standing still; stop it first")
+
+        def go():
+            self._write_verified(node, {p.MODES_OF_OPERATION: p.MODE_HOMING,
+                                        p.HOMING_METHOD: p.HOMING_ON_CURRENT_POSITION,
+                                        p.HOME_OFFSET: round(angle_deg * self.counts_per_deg)})
+            node.sdo[p.CONTROLWORD].raw = 0x0F
+            node.sdo[p.CONTROLWORD].raw = 0x0F | p.CW_NEW_SET_POINT  # homing operation start
+            deadline = time.monotonic() + 1.0
+            while not node.sdo[p.STATUSWORD].raw & p.SW_HOMING_ATTAINED:
+                if time.monotonic() > deadline:
+                    raise TurntableError(f"{self.name}: homing (method 35) not attained within 1 s")
+                time.sleep(self.sync_period_s)
+            node.sdo[p.CONTROLWORD].raw = 0x0F
+        self._sdo_or_halt(go)
+        self.wait_for(lambda s: abs(s.angle_deg - angle_deg) < 2 / self.counts_per_deg, timeout=1.0)
 
     def reset_fault(self, timeout: float = 2.0) -> None:
         node = self.node
