@@ -28,7 +28,7 @@ from rishw.emulators.world import World
 from rishw.errors import ConfigError
 
 
-MOTION_STEP_S = 0.001
+MOTION_STEP_S = 0.002
 CAN_BITRATE = 500_000
 DRIVE_NODE_ID = 5
 
