@@ -141,10 +141,19 @@ class AsciiPositioner(Turntable):
         self.command(f"S{self._preset_for(velocity_deg_s)}")
         self.command("CW" if velocity_deg_s > 0 else "CC")
 
-    def stop(self) -> None:
-        if self.port is not None:
-            self.command("ST")
-            self.log.info("turntable stop sent", port=self.url)
+    def stop(self, confirm_s: float = 3.0) -> None:
+        """ST, then DIR? until the controller reports it stands (it says so in the log)."""
+        if self.port is None:
+            return
+        self.command("ST")
+        self.log.info("turntable stop sent", port=self.url)
+        deadline = time.monotonic() + confirm_s
+        while self.query("DIR?") != "0":
+            if time.monotonic() > deadline:
+                self.log.critical("turntable did not stop", port=self.url)
+                raise TurntableError(f"{self.name}: still moving {confirm_s:g} s after ST; stop it by hand")
+            time.sleep(0.02)
+        self.log.info("turntable stopped", port=self.url)
 
     quick_stop = stop  # the controller has one stop
 

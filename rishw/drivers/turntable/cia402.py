@@ -306,12 +306,20 @@ class Cia402Turntable(Turntable):
                 self.log.error("turntable halt after a failed command failed", drive=self.name)
             raise
 
-    def stop(self) -> None:
-        """Decelerate to a stop (halt bit); the drive stays enabled."""
+    def stop(self, confirm_s: float = 3.0) -> None:
+        """Decelerate to a stop (halt bit), confirmed by the velocity the drive reports; it stays enabled."""
         if self.node is None:
             return
         self._sdo(lambda: setattr(self.node.sdo[p.CONTROLWORD], "raw", 0x0F | p.CW_HALT))
         self.log.info("turntable stop sent", drive=self.name)
+        deadline = time.monotonic() + confirm_s
+        while abs(self._sdo(lambda: self.node.sdo[p.VELOCITY_ACTUAL].raw)) > 0:
+            if time.monotonic() > deadline:
+                self.log.critical("turntable did not stop", drive=self.name)
+                raise TurntableError(f"{self.name}: still turning {confirm_s:g} s after halt; quick stop or "
+                                     f"switch the drive off")
+            time.sleep(self.sync_period_s)
+        self.log.info("turntable stopped", drive=self.name)
 
     def quick_stop(self) -> None:
         if self.node is None:
