@@ -57,12 +57,10 @@ def run(surface: Surface, plan: Plan, dt_s: float = 5e-4, model: TransientModel 
     for s in plan.steps:
         state.switch(s.t_s, s.table)
     transient = power.copy()
-    settled = np.ones(len(t), dtype=bool)
+    settled = state.settled_many(t)
     reference = power.copy()
-    for i, ti in enumerate(t):
-        if state.settled(ti):
-            continue
-        settled[i] = False
+    for i in np.flatnonzero(~settled):
+        ti = t[i]
         transient[i] = np.abs(surface.field_of_weights(state.weights(ti), u[i:i + 1])[0]) ** 2
         if step[i] >= 0 and ti - plan.steps[step[i]].t_s < model.switch_time_s:
             reference[i] = min(power[i], prev_power[i])

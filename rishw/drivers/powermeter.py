@@ -52,6 +52,8 @@ class PowerMeter:
         self.aver_count = 4
         self.aver_state = True
         self.aperture_s = 0.5e-3
+        self.count: int | None = None  # TRIG:COUN as configured
+        self.fmt = "ASC"
         self.one_way_s = 0.0
         self.rtt_spread_s = 0.0
 
@@ -192,7 +194,7 @@ class PowerMeter:
 
     # ------------------------------------------------------------------ readings
     def _values(self, command: str) -> np.ndarray:
-        if getattr(self, "fmt", "ASC") == "REAL":
+        if self.fmt == "REAL":
             return np.array(self._io(lambda: self.inst.query_binary_values(command, datatype="d", is_big_endian=True),
                                      command))
         return np.array(self._io(lambda: self.inst.query_ascii_values(command), command))
@@ -233,6 +235,6 @@ class PowerMeter:
         return Acquisition(t, np.concatenate(values), period, rate, self.rtt_spread_s / 2)
 
     def configure_burst(self, burst: int) -> None:
-        if getattr(self, "count", None) != burst:
+        if self.count != burst:
             self.send(f"TRIG:COUN {burst}")
             self.count = burst

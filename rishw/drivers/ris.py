@@ -10,6 +10,7 @@ driver always knows what the surface shows or says that it does not.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -186,7 +187,7 @@ class RisController:
     def request(self, msg: fp.Message, expect: type = fp.Ack):
         """Send msg (a fresh seq is assigned), return its reply of type `expect`."""
         seq = self.next_seq()
-        msg = type(msg)(**{**msg.__dict__, "seq": seq})
+        msg = dataclasses.replace(msg, seq=seq)
         return self.exchange(fp.encode(msg), seq, expect, msg.TYPE.name)
 
     def exchange(self, frame: bytes, seq: int, expect: type, what: str):

@@ -39,7 +39,6 @@ class Cia402Drive:
         self.mode = 0
         self.controlword = 0
         self.error_code = 0
-        self.target_reached = True
         self.homed = False
         self.sync_count = 0
         self.heartbeat_seen_ns: int | None = None
@@ -167,7 +166,6 @@ class Cia402Drive:
         speed = self._get(p.PROFILE_VELOCITY) / self.counts_per_deg
         try:
             self.axis.seek(target, speed or None)
-            self.target_reached = False
         except ValueError:
             self._fault(0xFF00)
 
@@ -191,12 +189,9 @@ class Cia402Drive:
             sw = p.STATE_BITS[self.state] | p.SW_REMOTE
             if self.state not in ("SWITCH ON DISABLED",):
                 sw |= p.VOLTAGE_ENABLED
-            if self.state in ("SWITCH ON DISABLED", "FAULT", "FAULT REACTION ACTIVE"):
-                sw |= 0x20 if self.state != "SWITCH ON DISABLED" else 0
-            moving = self.axis.moving()
-            if self.mode == p.MODE_PROFILE_POSITION and not moving:
-                self.target_reached = True
-            if not moving and (self.mode != p.MODE_PROFILE_POSITION or self.target_reached):
+            if self.state in ("FAULT", "FAULT REACTION ACTIVE"):
+                sw |= 0x20  # quick stop bit: not active
+            if not self.axis.moving():
                 sw |= p.SW_TARGET_REACHED
             if self.mode == p.MODE_PROFILE_POSITION and self.controlword & p.CW_NEW_SET_POINT:
                 sw |= p.SW_SET_POINT_ACK

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rishw.emulators.scpi import ScpiError, compile_pattern, match, parse_bool, parse_choice, parse_line, parse_number
+from rishw.emulators.scpi import ERRORS, ScpiError, compile_pattern, match, parse_bool, parse_choice, parse_line, parse_number
 from rishw.emulators.world import World
 
 BASE_PERIOD_S = {"NORMal": 0.05, "DOUBle": 0.025}
@@ -96,8 +96,6 @@ class PowerMeter:
         return b";".join(replies) + b"\n" if replies else None
 
     def _push(self, code: int, text: str) -> None:
-        from rishw.emulators.scpi import ERRORS
-
         if len(self.errors) >= ERROR_QUEUE:  # full: the last entry becomes the overflow
             self.errors[-1] = (-350, ERRORS[-350])
             return

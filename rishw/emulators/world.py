@@ -80,10 +80,5 @@ class World:
             return self._state.table_at(float("inf")).copy()
 
     def level_db(self, host_ns: int | None = None) -> float:
-        """Level toward the terminal at host_ns, transients included, relative to the broadside peak."""
-        host_ns = time.monotonic_ns() if host_ns is None else host_ns
-        with self.lock:
-            w = self._state.weights(host_ns / 1e9)
-            u = direction(self.terminal_az_deg, self.terminal_el_deg)[None]
-        power = np.abs(self.surface.field_of_weights(w, u)[0]) ** 2
-        return float(10 * np.log10(max(power, 1e-300) / self.surface.reference_power))
+        """Level toward the terminal at host_ns (now by default), transients included."""
+        return float(self.levels_db([time.monotonic_ns() if host_ns is None else host_ns])[0])

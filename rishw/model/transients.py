@@ -147,5 +147,4 @@ class SurfaceState:
 
     def settled(self, t_s: float) -> bool:
         """True when no switch still disturbs the surface at t_s."""
-        _, droop, moving = self._recent(t_s)
-        return not moving and not bool(np.any(self._margins < droop))
+        return bool(self.settled_many(np.array([t_s]))[0])
