@@ -209,3 +209,20 @@ def test_cancel_schedule(chamber):
         assert ris.cancel_schedule().queue_free == ris.info.queue_depth
         assert ris.poll_events(0.7) == [], "nothing ran"
         host_knows_the_truth(ris, backdoor)
+
+
+def test_clock_fit_tracks_the_device_and_starts_afresh_after_a_restart():
+    with emulator("--drift-ppm", "50") as (endpoints, _), BackdoorClient(endpoints["backdoor"]) as backdoor, \
+            RisController(endpoints["ris"]) as ris:
+        def error_us(fit) -> float:
+            truth = backdoor.call("clock")
+            now = truth["host_ns"]
+            return fit.device_us(now) - (truth["offset_us"] + (now - truth["epoch_ns"]) * (1 + truth["drift_ppm"] * 1e-6) / 1e3)
+
+        fit = ris.sync_clock(32)
+        assert fit.samples == 32
+        assert -150 < error_us(fit) < 400, "never much early (bounds are true), late by the link's delay floor"
+        backdoor.call("reset")  # a brown-out: the device clock counts from its offset again
+        fit = ris.sync_clock(8)
+        assert fit.samples == 8, "the history from before the restart is dropped"
+        assert -150 < error_us(fit) < 400

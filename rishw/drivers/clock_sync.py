@@ -1,11 +1,17 @@
 """Estimating a device clock against the host's CLOCK_MONOTONIC from timestamped round trips.
 
-The device stamps a TIME request at the arrival of its last byte (PROTOCOL.md), so each sample
-brackets that instant between the request's write plus its wire time (earliest) and the
-reply's arrival less its wire time (latest). The earliest bound is the estimate: it is off only
-by the host's write latency, which the tightest round trips minimise; the latest bound only
-serves to rank the samples. A least-squares line through the kept samples gives offset and
-drift, as NTP-like schemes do.
+The device stamps a TIME request at the arrival of its last byte (PROTOCOL.md). The host knows
+a hard lower bound for that instant: the moment it started the write plus the request's wire
+time. The true instant is later by the link's one-way delay, which is never below a floor and
+often far above it (OS scheduling, USB or pty buffering). So the points (earliest host bound,
+device reading) all lie on or above the true line shifted by that floor, and the line that
+runs under all of them, as close as it can, estimates it: the lower-envelope fit of Moon,
+Skelly and Towsley (1999), a linear program whose optimum is the edge of the points' lower
+convex hull above their mean. Least squares over the points, or over the tightest round trips,
+follows the delays instead and was tried first (docs/ris.md has the figures).
+
+What the host cannot observe is the floor itself, the shortest write-to-stamp delay of the
+link; every estimate is late by it (about 10 us through a pty).
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ class ClockFit:
     ref_ns: int
     offset_us: float
     rate: float
-    residual_us: float  # rms misfit of the kept samples
+    delay_us: float  # mean of the samples' delays above the fitted floor: how noisy the link is
     samples: int
 
     @property
@@ -36,28 +42,45 @@ class ClockFit:
         return int(self.ref_ns + (device_us - self.offset_us) * 1000.0 / self.rate)
 
 
-MIN_BASELINE_US = 2e6  # below this the drift is not estimated: sample noise would dominate it
+MIN_BASELINE_US = 2e6  # below this the drift is not estimated: the delay floor's jitter would dominate it
 
 
-def fit(samples: list[tuple[int, int, int]], keep: float = 0.4) -> ClockFit:
-    """samples: (host_ns earliest, host_ns latest, device_us). Keeps the tightest `keep` fraction.
+def lower_envelope(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """(slope, intercept) of the line under all points (x, y) with the least summed gap to them."""
+    order = np.argsort(x, kind="stable")
+    hull: list[tuple[float, float]] = []
+    for px, py in zip(x[order], y[order]):  # lower hull, Andrew's monotone chain
+        while len(hull) >= 2:
+            (ax, ay), (bx, by) = hull[-2], hull[-1]
+            if (bx - ax) * (py - ay) - (by - ay) * (px - ax) > 0:
+                break
+            hull.pop()
+        hull.append((px, py))
+    x_mean = float(np.mean(x))
+    for (ax, ay), (bx, by) in zip(hull, hull[1:]):
+        if ax <= x_mean <= bx and bx > ax:
+            slope = (by - ay) / (bx - ax)
+            return slope, ay - slope * ax
+    raise ValueError("a lower envelope needs samples at two or more host instants")
 
-    Over less than MIN_BASELINE_US of host time only the offset is fitted (rate 1): 20 us of
-    timestamp noise over 0.1 s would otherwise mean a 200 ppm error in the rate, worse than a
+
+def fit(samples: list[tuple[int, int, int]]) -> ClockFit:
+    """samples: (host_ns the request's last byte reached the device at the earliest, host_ns at
+    the latest, device_us it read then). Only the earliest bound enters the fit.
+
+    Over less than MIN_BASELINE_US of host time only the offset is fitted (rate 1): a few us of
+    jitter over 0.1 s would otherwise mean tens of ppm of error in the rate, worse than a
     crystal's own tolerance.
     """
     if len(samples) < 2:
         raise ValueError("a clock fit needs at least two samples")
     arr = np.array(samples, dtype=np.float64)
-    width = arr[:, 1] - arr[:, 0]
-    kept = arr[width <= np.quantile(width, keep)] if len(arr) >= 4 else arr
-    host = kept[:, 0]
-    ref = int(host[0])
-    x = (host - ref) / 1000.0  # us
-    y = kept[:, 2]
+    ref = int(arr[:, 0].min())
+    x = (arr[:, 0] - ref) / 1000.0  # us
+    y = arr[:, 2]
     if np.ptp(x) < MIN_BASELINE_US:
-        rate, offset = 1.0, float(np.mean(y - x))
+        rate, offset = 1.0, float(np.min(y - x))
     else:
-        rate, offset = np.polyfit(x, y, 1)
-    residual = float(np.sqrt(np.mean((y - (offset + rate * x)) ** 2)))
-    return ClockFit(ref, float(offset), float(rate), residual, len(kept))
+        rate, offset = lower_envelope(x, y)
+    delay = float(np.mean(y - (offset + rate * x)))
+    return ClockFit(ref, float(offset), float(rate), delay, len(arr))

@@ -84,6 +84,11 @@ class PreparedPlan:
     steps: list[PreparedStep] = field(default_factory=list)
 
 
+POLL_S = 0.05  # longest single wait on the port, so a deadline is never overshot by more
+CLOCK_WINDOW_S = 60.0  # clock fit history: long enough to find the link's delay floor often, short
+                       # against a crystal's temperature drift
+
+
 class RisController:
     def __init__(self, url: str, baudrate: int = 115200, *, timeout_s: float | None = None, retries: int = 3,
                  reconnect_s: float = 5.0, expect_shape: tuple[int, int] | None = None,
@@ -101,6 +106,9 @@ class RisController:
         self.events: deque[fp.Latched] = deque(maxlen=4096)  # LATCHED notifications, oldest first
         self._decoder = fp.StreamDecoder()
         self._inbox: list[fp.Message] = []
+        self.rx_ns = 0  # CLOCK_MONOTONIC of the last read from the port
+        self.clock_samples: deque[tuple[float, float, int]] = deque()  # TIME round trips, see sync_clock
+        self.clock: ClockFit | None = None  # the latest fit of the device clock
         self._seq = int(time.monotonic_ns() // 1000) & 0xFFFF  # not 0 after every restart of the host
         self.log = log.bind(port=url)
 
@@ -229,22 +237,29 @@ class RisController:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return None
-            self.port.timeout = min(remaining, 0.05)
-            data = self.port.read(max(1, self.port.in_waiting))
-            for msg in self._decoder.feed(data):
-                if isinstance(msg, fp.Latched):
-                    self.events.append(msg)
-                else:
-                    self._inbox.append(msg)
+            self._receive(remaining)
+
+    def _receive(self, wait_s: float) -> None:
+        """Decode what has arrived, waiting up to wait_s for a first byte; rx_ns: when it was read.
+
+        The port's timeout is set only when it changes (pyserial reconfigures the port for each
+        change), and bytes already waiting are read at once, so rx_ns follows the arrival closely.
+        """
+        timeout = min(wait_s, POLL_S)
+        if self.port.timeout != timeout:
+            self.port.timeout = timeout
+        data = self.port.read(max(1, self.port.in_waiting))
+        if data and self.port.in_waiting:
+            data += self.port.read(self.port.in_waiting)
+        self.rx_ns = time.monotonic_ns()
+        for msg in self._decoder.feed(data):
+            (self.events if isinstance(msg, fp.Latched) else self._inbox).append(msg)
 
     def poll_events(self, wait_s: float = 0.0) -> list[fp.Latched]:
         """Read what has arrived (waiting up to wait_s for something) and return the LATCHED events."""
         deadline = time.monotonic() + wait_s
         while True:
-            self.port.timeout = max(0.0, min(deadline - time.monotonic(), 0.05))
-            data = self.port.read(max(1, self.port.in_waiting)) if self.port.timeout or self.port.in_waiting else b""
-            for msg in self._decoder.feed(data):
-                (self.events if isinstance(msg, fp.Latched) else self._inbox).append(msg)
+            self._receive(max(0.0, deadline - time.monotonic()))
             if self.events or time.monotonic() >= deadline:
                 events = list(self.events)
                 self.events.clear()
@@ -362,32 +377,40 @@ class RisController:
     def cancel_schedule(self) -> fp.Ack:
         return self.request(fp.CancelSchedule())
 
-    def sync_clock(self, samples: int = 16, fit_from: list | None = None) -> ClockFit:
-        """Estimate the device clock against CLOCK_MONOTONIC from TIME round trips.
+    def sync_clock(self, samples: int = 16) -> ClockFit:
+        """Add `samples` TIME round trips to the clock history (its last CLOCK_WINDOW_S) and fit it.
 
         A sample is (host instant the request's last byte reached the device at the earliest,
-        latest, device reading); the write's return starts the bracket, since the bytes are with
-        the OS by then. A round trip that times out is simply not a sample.
+        latest, device reading): the clock is read just before the write, which is then a true
+        lower bound even if the write is preempted, and the reply's bound is the read that
+        delivered it. A round trip that times out is simply not a sample. A reading below the
+        last one means the device restarted its clock (a reset, a brown-out): the history from
+        before it is dropped.
         """
-        points = list(fit_from or [])
         byte_ns = 10e9 / self.baudrate
         for _ in range(samples):
             seq = self.next_seq()
             frame = fp.encode(fp.Time(seq=seq))
             try:
-                self.port.write(frame)
                 written = time.monotonic_ns()
+                self.port.write(frame)
                 reply = self._wait_reply(seq, self.timeout_for(frame))
             except (serial.SerialException, OSError) as exc:
                 self._reconnect(exc)
                 continue
-            received = time.monotonic_ns()
-            if isinstance(reply, fp.TimeReply):
-                points.append((written + len(frame) * byte_ns, received - len(fp.encode(reply)) * byte_ns, reply.t_us))
-        if len(points) < 2:
+            if not isinstance(reply, fp.TimeReply):
+                continue
+            if self.clock_samples and reply.t_us < self.clock_samples[-1][2]:
+                self.log.warning("ris clock restarted, clock history dropped", device_us=reply.t_us)
+                self.clock_samples.clear()
+            self.clock_samples.append((written + len(frame) * byte_ns, self.rx_ns - len(fp.encode(reply)) * byte_ns,
+                                       reply.t_us))
+        while self.clock_samples and self.clock_samples[0][0] < time.monotonic_ns() - CLOCK_WINDOW_S * 1e9:
+            self.clock_samples.popleft()
+        if len(self.clock_samples) < 2:
             raise RisTimeoutError(f"RIS controller at {self.url}: too few TIME replies to estimate its clock")
-        self.clock_samples = points
-        return fit(points)
+        self.clock = fit(list(self.clock_samples))
+        return self.clock
 
     # ------------------------------------------------------------------ plans
     def prepare(self, plan) -> PreparedPlan:

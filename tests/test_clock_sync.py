@@ -1,0 +1,57 @@
+"""The device clock fit: a line under every (earliest host bound, device reading) point."""
+
+import numpy as np
+import pytest
+
+from rishw.drivers.clock_sync import fit, lower_envelope
+
+OFFSET_US, DRIFT_PPM, FLOOR_US = 123_456.0, 50.0, 10.0
+
+
+def samples(seconds: float, per_s: float = 20.0, seed: int = 1) -> list[tuple[int, int, int]]:
+    """Round trips whose one-way delay is a floor plus a heavy tail, as over a pty on a busy host."""
+    rng = np.random.default_rng(seed)
+    host = np.sort(rng.uniform(0, seconds * 1e9, int(seconds * per_s))).astype(np.int64) + 5_000_000_000
+    delay_us = FLOOR_US + rng.exponential(60.0, host.size) + (rng.random(host.size) < 0.1) * rng.exponential(2000.0, host.size)
+    true_host_ns = host + delay_us * 1000
+    device = np.floor(OFFSET_US + (true_host_ns - 5_000_000_000) * (1 + DRIFT_PPM * 1e-6) / 1000).astype(np.int64)
+    return [(int(h), int(h + 400_000), int(d)) for h, d in zip(host, device)]
+
+
+def true_device_us(host_ns: int) -> float:
+    return OFFSET_US + (host_ns - 5_000_000_000) * (1 + DRIFT_PPM * 1e-6) / 1000
+
+
+def test_finds_the_delay_floor_through_a_heavy_tail():
+    pts = samples(30)
+    f = fit(pts)
+    assert f.samples == len(pts)
+    assert abs(f.drift_ppm - DRIFT_PPM) < 0.5
+    ahead = pts[-1][0] + 200_000_000
+    error = f.device_us(ahead) - true_device_us(ahead)  # the fit is late by the floor it cannot observe
+    assert FLOOR_US - 2 < error < FLOOR_US + 3
+    least_squares = np.polyfit([p[0] / 1e3 for p in pts], [p[2] for p in pts], 1)
+    assert np.polyval(least_squares, ahead / 1e3) - true_device_us(ahead) > 100, "the tail fools least squares"
+    assert f.host_ns(f.device_us(ahead)) == pytest.approx(ahead, abs=2)
+
+
+def test_the_line_runs_under_every_point_and_touches_the_hull():
+    pts = samples(10, seed=7)
+    x = np.array([(p[0] - pts[0][0]) / 1e3 for p in pts])
+    y = np.array([p[2] for p in pts], dtype=float)
+    slope, intercept = lower_envelope(x, y)
+    gap = y - (intercept + slope * x)
+    assert gap.min() > -1e-6 and np.sum(np.abs(gap) < 1e-6) >= 2
+
+
+def test_a_short_history_fits_the_offset_only():
+    pts = samples(1.0)
+    f = fit(pts)
+    assert f.rate == 1.0
+    error = f.device_us(pts[0][0]) - true_device_us(pts[0][0])
+    assert FLOOR_US - 2 < error < FLOOR_US + 60, "at most the drift over the 1 s of history above the floor"
+
+
+def test_one_sample_is_not_a_fit():
+    with pytest.raises(ValueError, match="at least two"):
+        fit(samples(1.0)[:1])
