@@ -83,9 +83,22 @@ def test_latch_at_and_schedule_run_on_the_device_clock(dev):
     events = dev.due(dev.clock.host_ns(t_dev + 500))
     assert [e.seq for e in events] == [5] and list(dev.world.table()[7]) == [1, 0] * 8
     assert not dev.world.table()[0].any(), "LATCH_AT not yet"
-    events = dev.due(dev.clock.host_ns(t_dev + 2000))  # reached late: applied at once, time reported
-    assert [e.seq for e in events] == [4] and events[0].t_us >= t_dev + 2000
+    late_ns = dev.clock.host_ns(t_dev + 2000)
+    events = dev.due(late_ns)  # run late by the emulator: the device's timer latched on time all the same
+    assert [e.seq for e in events] == [4] and events[0].t_us == t_dev + 1000
     assert dev.world.table()[0].all()
+    assert dev.world.latches[-1]["run_late_ns"] == late_ns - dev.clock.host_ns(t_dev + 1000)
+
+
+def test_a_timed_latch_never_rewrites_what_a_measurement_saw(dev):
+    now = time.monotonic_ns()
+    t_dev = dev.clock.device_us(now)
+    one(dev, fp.Schedule(t_us=t_dev + 500, rows=((3, ROW1),), seq=1), now)
+    seen_ns = dev.clock.host_ns(t_dev + 800)
+    dev.world.levels_db([seen_ns])  # the power meter measured the surface past the latch's instant
+    events = dev.due(dev.clock.host_ns(t_dev + 900))
+    assert events[0].t_us == dev.clock.device_us(seen_ns + 1), "latched after what was seen, and says so"
+    assert dev.world.latches[-1]["host_ns"] == seen_ns + 1
 
 
 def test_queue_full_cancel_and_reset(dev):

@@ -56,8 +56,10 @@ class RisDevice:
         self.counters = dict.fromkeys(("rx_frames", "crc_errors", "framing_errors", "naks", "latches", "retransmits"), 0)
         self.last_latch_us = fp.NO_TIME
         self.reset_cause = cause
-        if not np.array_equal(self.world.table(), self.active):
-            self.world.apply(self.active, host_ns, source="reset" if cause != fp.RESET_BROWN_OUT else "brown-out")
+        with self.world.lock:
+            if not np.array_equal(self.world.table(), self.active):
+                self.world.apply(self.active, self.world.earliest_switch_ns(host_ns),
+                                 source="reset" if cause != fp.RESET_BROWN_OUT else "brown-out")
 
     def brown_out(self, host_ns: int) -> None:
         self._power_on(host_ns, fp.RESET_BROWN_OUT)
@@ -68,21 +70,23 @@ class RisDevice:
     def packed(self, table: np.ndarray) -> list[bytes]:
         return [fp.pack_row(row, self.bits) for row in table]
 
-    def _latch(self, rows: dict[int, np.ndarray] | None, host_ns: int, source: str, seq: int) -> int:
+    def _latch(self, rows: dict[int, np.ndarray] | None, host_ns: int, source: str, seq: int, **info) -> int:
         """Apply rows (or every dirty staged row) to the drivers at one instant; device time of apply."""
         if rows is None:
             rows = {m: self.staged[m].copy() for m in sorted(self.dirty)}
             self.dirty.clear()
-        t_us = self.clock.device_us(host_ns)
-        if rows:
-            for m, states in rows.items():
-                self.active[m] = states
-                if m not in self.dirty:
-                    self.staged[m] = states  # the staging view of a clean row is the active row
-            self.counters["latches"] += 1
-            self.last_latch_us = t_us
+        if not rows:
+            return self.clock.device_us(host_ns)
+        for m, states in rows.items():
+            self.active[m] = states
+            if m not in self.dirty:
+                self.staged[m] = states  # the staging view of a clean row is the active row
+        self.counters["latches"] += 1
+        with self.world.lock:
+            host_ns = self.world.earliest_switch_ns(host_ns)
+            t_us = self.last_latch_us = self.clock.device_us(host_ns)
             self.world.apply(self.active, host_ns, source=source, seq=seq, device_us=t_us,
-                             crc=fp.table_crc(self.packed(self.active)))
+                             crc=fp.table_crc(self.packed(self.active)), **info)
         return t_us
 
     # ------------------------------------------------------------------ requests
@@ -210,7 +214,13 @@ class RisDevice:
         return self.clock.host_ns(min(times)) if times else None
 
     def due(self, host_ns: int) -> list[fp.Latched]:
-        """Run every timed latch whose device time has come (late ones at once); their events."""
+        """Run every timed latch whose device time has come; their events.
+
+        The MCU's timer compare strobes the drivers at the entry's own device time, whenever the
+        emulator gets round to it: how late it did (run_late_ns in the World's log) is the
+        emulator's, not the device's. Only if a measurement has already seen the surface after
+        that instant does the latch take effect later, and LATCHED says when.
+        """
         now_us = self.clock.device_us(host_ns)
         events = []
         while True:
@@ -227,6 +237,7 @@ class RisDevice:
             else:
                 self.queue.pop(0)
                 source = "schedule"
-            t_us = self._latch(entry.rows, host_ns, source, entry.seq)
+            at_ns = self.clock.host_ns(entry.t_us)
+            t_us = self._latch(entry.rows, at_ns, source, entry.seq, run_late_ns=host_ns - at_ns)
             events.append(fp.Latched(t_us=t_us, crc=fp.table_crc(self.packed(self.active)),
                                      queue_len=len(self.queue) + (self.armed is not None), seq=entry.seq))

@@ -31,6 +31,7 @@ class World:
         self.terminal_offset_deg = 0.0  # terminal azimuth seen from the surface at turntable angle 0
         self.terminal_el_deg = 0.0
         self._angles: deque = deque(maxlen=20_000)  # (host_ns, axis position): 20 s at 1 kHz
+        self.observed_ns = 0  # the latest instant a measurement has taken the surface at
 
     def step_axis(self, host_ns: int | None = None) -> None:
         """Advance the turntable and remember where it was, for measurements of the recent past."""
@@ -53,6 +54,8 @@ class World:
         u = direction(az + self.terminal_offset_deg, self.terminal_el_deg).reshape(-1, 3)
         power = np.empty(len(times_ns))
         with self.lock:
+            if len(times_ns):
+                self.observed_ns = max(self.observed_ns, int(times_ns.max()))
             groups, unsettled = self._state.steady_groups(times_ns / 1e9)
             for table, mask in groups:
                 power[mask] = np.abs(self.surface.field(table, u[mask])) ** 2
@@ -67,13 +70,17 @@ class World:
         with self.axis.lock:
             return self.terminal_offset_deg + self.axis.position
 
-    def apply(self, table: np.ndarray, host_ns: int | None = None, source: str = "", **info) -> int:
-        """The surface takes `table` at host_ns; returns the number of elements that flip."""
-        host_ns = time.monotonic_ns() if host_ns is None else host_ns
+    def earliest_switch_ns(self, host_ns: int) -> int:
+        """host_ns, or later if a measurement or an earlier switch has already taken the surface
+        past it: what has been observed is never rewritten (hold the lock from this to apply)."""
+        with self.lock:
+            return max(host_ns, self.observed_ns + 1, self.latches[-1]["host_ns"] if self.latches else 0)
+
+    def apply(self, table: np.ndarray, host_ns: int, source: str = "", **info) -> None:
+        """The surface takes `table` at host_ns (see earliest_switch_ns)."""
         with self.lock:
             flips = self._state.switch(host_ns / 1e9, table)
             self.latches.append({"host_ns": host_ns, "flips": flips, "source": source, **info})
-            return flips
 
     def table(self) -> np.ndarray:
         with self.lock:
