@@ -4,10 +4,12 @@
    ACK) at 115200 and 1000000 baud, as a ratio to the wire limit: baud / (10 x (request + ACK bytes)).
 2. Write-to-ACK time, median and p99, against the wire time of request + ACK.
 3. Scheduled latches on the device clock (SCHEDULE at a host instant converted with the clock fit)
-   against the host clock, the emulated crystal drifting by 50 ppm, over --duration seconds
+   against the host clock, the emulated crystal drifting by 50 ppm, after 20 s of clock history
+   and with 20 TIME round trips a second from then on, over --duration seconds
    (60 by default); side by side with the baseline of host-timed latches (sleep to the deadline,
    then write WRITE_ROW + latch). Errors are actual latch instants (the emulator's record on the
-   shared CLOCK_MONOTONIC) minus targets.
+   shared CLOCK_MONOTONIC) minus targets. A timed latch takes effect at its device time, as the
+   MCU's timer compare strobes it; how late the emulator's loop got round to it is printed apart.
 Run: python scripts/bench/bench_ris.py [--duration 60]
 """
 
@@ -49,30 +51,26 @@ def throughput(baud: int, frames: int = 400) -> None:
               f"(wire time {(req + ack) * 10 / baud * 1e6:5.0f} us)")
 
 
+SYNC_FIRST_S = 20.0
+
+
 def latch_accuracy(duration_s: float, drift_ppm: float = 50.0, period_s: float = 0.1) -> None:
     with emulator("--drift-ppm", str(drift_ppm)) as (ep, _), RisController(ep["ris"]) as ris, \
             BackdoorClient(ep["backdoor"]) as backdoor:
-        points = []
-        for _ in range(30):  # synchronise first: 3 s of TIME round trips, as a session does before it runs
-            ris.sync_clock(2, fit_from=points)
-            points = list(ris.clock_samples)
-            time.sleep(0.1)
-        fit = ris.sync_clock(2, fit_from=points)
-        points = list(ris.clock_samples)
+        deadline = time.monotonic() + SYNC_FIRST_S  # clock history first, as the daemon keeps it all along
+        while time.monotonic() < deadline:
+            fit = ris.sync_clock(2)
+            time.sleep(period_s)
         rows = [np.zeros(16, dtype=np.uint8), np.ones(16, dtype=np.uint8)]
         targets_dev, targets_host_timed, requested_us = [], [], []
         start = time.monotonic_ns()
         end = start + int(duration_s * 1e9)
-        next_sync = start
         i = 0
         while True:
             now = time.monotonic_ns()
             if now >= end:
                 break
-            if now >= next_sync:  # keep the fit fresh: a few samples a second, a 20 s window
-                fit = ris.sync_clock(4, fit_from=[p for p in points if p[0] > now - 20e9])
-                points = list(ris.clock_samples)
-                next_sync = now + 1_000_000_000
+            fit = ris.sync_clock(2)  # keep the fit fresh: 20 TIME round trips a second, 2 % of the link
             target = now + 200_000_000  # schedule 200 ms ahead
             if i % 2 == 0:
                 requested_us.append(int(round(fit.device_us(target))))
@@ -88,18 +86,20 @@ def latch_accuracy(duration_s: float, drift_ppm: float = 50.0, period_s: float =
             time.sleep(max(0.0, period_s - (time.monotonic_ns() - now) / 1e9))
         time.sleep(0.3)
         log = backdoor.call("latches")["latches"]
-        sched = [e["host_ns"] for e in log if e["source"] == "schedule"]
-        late = np.array([e["device_us"] for e in log if e["source"] == "schedule"][:len(requested_us)]) - requested_us
+        timed = [e for e in log if e["source"] == "schedule"][:len(requested_us)]
+        late = np.array([e["device_us"] for e in timed]) - requested_us  # > 0 only if the World was seen past it
+        run_late = np.array([e["run_late_ns"] for e in timed]) / 1e3
         host = [e["host_ns"] for e in log if e["source"] == "write_row"]
-        err_dev = (np.array(sched[:len(targets_dev)]) - np.array(targets_dev)) / 1e3
+        err_dev = (np.array([e["host_ns"] for e in timed]) - np.array(targets_dev[:len(timed)])) / 1e3
         err_host = (np.array(host[:len(targets_host_timed)]) - np.array(targets_host_timed)) / 1e3
         print(f"scheduled latches over {duration_s:g} s, crystal drift {drift_ppm:g} ppm "
-              f"(fit: {fit.drift_ppm:+.1f} ppm, residual {fit.residual_us:.1f} us):")
+              f"(fit: {fit.drift_ppm:+.1f} ppm, mean delay above the floor {fit.delay_us:.1f} us):")
         for name, err in (("device-timed (SCHEDULE)", err_dev), ("host-timed (baseline)", err_host)):
             print(f"  {name:24s} n={len(err):4d}  median {np.median(err):+8.1f} us  p99 |err| "
                   f"{np.percentile(np.abs(err), 99):8.1f} us  max |err| {np.abs(err).max():8.1f} us")
-        print(f"  of which the emulated device ran late (device clock): median {np.median(late):.1f} us, "
-              f"p99 {np.percentile(late, 99):.1f} us, max {late.max()} us")
+        print(f"  device-timed latches off their requested device time: {np.count_nonzero(late)} "
+              f"(max {late.max()} us); the emulator's loop reached them late by median {np.median(run_late):.1f} us, "
+              f"p99 {np.percentile(run_late, 99):.1f} us, max {run_late.max():.1f} us (the timer compare is not late)")
         p99_dev, p99_host = np.percentile(np.abs(err_dev), 99), np.percentile(np.abs(err_host), 99)
         print(f"  p99 ratio baseline / device-timed: {p99_host / p99_dev:.1f}x; target p99 <= 50 us: "
               f"{'ok' if p99_dev <= 50 else 'MISSED'}")
