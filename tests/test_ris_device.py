@@ -1,6 +1,5 @@
 """The emulated firmware's semantics, without a transport: as strict as PROTOCOL.md."""
 
-import gc
 import time
 
 import pytest
@@ -8,7 +7,6 @@ import pytest
 import firmware_protocol as fp
 from rishw.emulators.clock import DeviceClock
 from rishw.emulators.ris_device import RisDevice
-from rishw.emulators.ris_frontend import GC_PERIOD_NS, GC_QUIET_NS, RisFrontend
 from rishw.emulators.world import World
 
 
@@ -121,25 +119,3 @@ def test_device_clock_drift():
     t0 = clock.epoch_ns
     assert clock.device_us(t0 + 1_000_000_000) == 1_000_050
     assert abs(clock.host_ns(1_000_050) - (t0 + 1_000_000_000)) <= 1
-
-
-def test_garbage_is_collected_only_away_from_timed_latches(dev):
-    frontend = RisFrontend(dev, ports=[])
-    collections = []
-    callback = lambda phase, info: phase == "start" and collections.append(info["generation"])  # noqa: E731
-    gc.callbacks.append(callback)
-    frontend.take_over_gc()
-    try:
-        assert not gc.isenabled(), "no automatic collection may strike during the spin to a latch"
-        now = time.monotonic_ns()
-        t_dev = dev.clock.device_us(now)
-        one(dev, fp.Schedule(t_us=t_dev + GC_QUIET_NS // 2000, rows=((0, ROW1),), seq=1), now)
-        assert not frontend.collect_garbage_if_quiet(now) and not collections
-        dev.due(dev.clock.host_ns(t_dev + GC_QUIET_NS // 1000))
-        assert frontend.collect_garbage_if_quiet(now) and collections == [2]
-        assert not frontend.collect_garbage_if_quiet(now + GC_PERIOD_NS // 2), "at most once a period"
-    finally:
-        frontend.release_gc()
-        frontend.stop()
-        gc.callbacks.remove(callback)
-    assert gc.isenabled()

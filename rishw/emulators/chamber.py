@@ -98,7 +98,6 @@ class Chamber:
             adapter.start()
         self.powermeter.start()
         self.backdoor.start()
-        self.ris.take_over_gc()
         return self
 
     def stop(self) -> None:
@@ -111,7 +110,6 @@ class Chamber:
             adapter.stop()
         self.drive.stop()
         self.ris.stop()
-        self.ris.release_gc()
         self._running.clear()
         self._motion.join(timeout=2)
         if self._own_dir:

@@ -8,7 +8,6 @@ device time (the loop wakes a little early and spins the last stretch, for accur
 
 from __future__ import annotations
 
-import gc
 import heapq
 import itertools
 import os
@@ -24,8 +23,6 @@ from rishw.emulators.ris_device import RisDevice
 SPIN_NS = 1_500_000  # wake this early for a timed latch, then spin
 ACTION_SPIN_NS = 300_000  # and this early for any other action (frame processing, a reply due)
 LATCH_GUARD_NS = 1_000_000  # no other work is started this close before a timed latch
-GC_QUIET_NS = 20_000_000  # the garbage collector runs only with no timed latch due this soon
-GC_PERIOD_NS = 1_000_000_000  # and at most this often
 
 
 def realtime_priority(priority: int = 10) -> bool:
@@ -60,8 +57,6 @@ class RisFrontend(SelectLoop):
         self.drop_replies = 0
         self.extra_delay_ns = 0
         self.extra_delay_count = 0
-        self._owns_gc = False
-        self._last_gc_ns = 0
 
     # ------------------------------------------------------------------ control (any thread)
     def start(self) -> None:
@@ -71,34 +66,6 @@ class RisFrontend(SelectLoop):
         self.stop_threads()
         for p in self.ports:
             p.close()
-
-    def take_over_gc(self) -> None:
-        """Collect garbage only between timed latches, for the whole process.
-
-        A full collection holds the GIL for milliseconds (7-14 ms measured in the chamber
-        process), and whenever one struck during the spin to a latch, the latch ran that late.
-        What is alive now is frozen out of every later collection, automatic collection is
-        switched off, and the loop collects when no latch is due within GC_QUIET_NS.
-        """
-        gc.freeze()
-        gc.disable()
-        self._owns_gc = True
-
-    def release_gc(self) -> None:
-        if self._owns_gc:
-            self._owns_gc = False
-            gc.unfreeze()
-            gc.enable()
-
-    def collect_garbage_if_quiet(self, now: int) -> bool:
-        if not self._owns_gc or now - self._last_gc_ns < GC_PERIOD_NS:
-            return False
-        latch = self.device.next_due_ns()
-        if latch is not None and latch - now <= GC_QUIET_NS:
-            return False
-        gc.collect()
-        self._last_gc_ns = time.monotonic_ns()
-        return True
 
     def call(self, fn, *args):
         """Run fn(*args) on the front-end's thread (so it never races the device) and return its result."""
@@ -111,7 +78,6 @@ class RisFrontend(SelectLoop):
     def _loop(self) -> None:
         realtime_priority()
         while self.running:
-            self.collect_garbage_if_quiet(time.monotonic_ns())
             now = time.monotonic_ns()
             deadline = self._next_deadline()
             timeout = None if deadline is None else max(0.0, (deadline - now) / 1e9)
