@@ -266,3 +266,6 @@ CLASSES = {cls.TYPE: cls for cls in (Info, WriteRow, WriteRows, Latch, ReadRow, 
                                      LatchAt, Schedule, CancelSchedule, Ack, Nak, InfoReply, RowData, CrcReply,
                                      StatusReply, TimeReply, Latched)}
 REQUESTS = frozenset(t for t in MsgType if t < 0x80)
+# requests that change nothing: executed afresh every time, never answered from the dedup cache
+# (a cached TIME reply would be a stale reading of the clock)
+READS = frozenset({MsgType.INFO, MsgType.READ_ROW, MsgType.TABLE_CRC, MsgType.STATUS, MsgType.TIME})

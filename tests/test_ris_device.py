@@ -2,12 +2,13 @@
 
 import time
 
+import numpy as np
 import pytest
 
 import firmware_protocol as fp
 from rishw.emulators.clock import DeviceClock
 from rishw.emulators.ris_device import RisDevice
-from rishw.emulators.world import World
+from rishw.emulators.world import SWITCH_AFTER_SEEN_NS, World
 
 
 @pytest.fixture
@@ -48,6 +49,13 @@ def test_retransmission_is_not_executed_twice(dev):
     assert first == again and dev.counters["retransmits"] == 1 and dev.counters["latches"] == 1
     other = one(dev, fp.WriteRow(row=1, data=ROW1, latch=True, seq=9))  # same seq, new content: a new request
     assert other != first and dev.counters["latches"] == 2
+
+
+def test_reads_are_answered_afresh_not_from_the_cache(dev):
+    now = time.monotonic_ns()
+    first = one(dev, fp.Time(seq=11), now)
+    again = one(dev, fp.Time(seq=11), now + 5_000_000)  # a new host that happens to reuse the seq
+    assert again.t_us - first.t_us in (5000, 5001) and dev.counters["retransmits"] == 0  # 50 ppm fast
 
 
 def test_write_rows_is_atomic(dev):
@@ -95,8 +103,8 @@ def test_a_timed_latch_never_rewrites_what_a_measurement_saw(dev):
     seen_ns = dev.clock.host_ns(t_dev + 800)
     dev.world.levels_db([seen_ns])  # the power meter measured the surface past the latch's instant
     events = dev.due(dev.clock.host_ns(t_dev + 900))
-    assert events[0].t_us == dev.clock.device_us(seen_ns + 1), "latched after what was seen, and says so"
-    assert dev.world.latches[-1]["host_ns"] == seen_ns + 1
+    assert events[0].t_us == dev.clock.device_us(seen_ns + SWITCH_AFTER_SEEN_NS), "after what was seen, and says so"
+    assert dev.world.latches[-1]["host_ns"] == seen_ns + SWITCH_AFTER_SEEN_NS
 
 
 def test_queue_full_cancel_and_reset(dev):
@@ -119,3 +127,10 @@ def test_device_clock_drift():
     t0 = clock.epoch_ns
     assert clock.device_us(t0 + 1_000_000_000) == 1_000_050
     assert abs(clock.host_ns(1_000_050) - (t0 + 1_000_000_000)) <= 1
+
+
+def test_host_ns_is_the_first_instant_the_device_clock_reads_it():
+    clock = DeviceClock(offset_us=1234.5, drift_ppm=-37.3)
+    for t_us in np.random.default_rng(3).integers(2000, 10**11, 5000):
+        host_ns = clock.host_ns(int(t_us))
+        assert clock.device_us(host_ns) == t_us and clock.device_us(host_ns - 1) == t_us - 1

@@ -89,7 +89,8 @@ class Chamber:
 
     def start(self) -> "Chamber":
         self.world.link.offset_db(self.world.surface)  # the reference pattern, computed before any reading
-        self.powermeter.meter.readings_dbm(time.monotonic_ns(), 4, 1e-3)  # and the first reading's set-up
+        self.powermeter.meter.readings_dbm(time.monotonic_ns() - 10_000_000, 4, 1e-3)  # and the first reading's
+        # set-up, in the past: the World never places a switch before what was measured
         self._running.set()
         self._motion.start()
         self.ris.start()

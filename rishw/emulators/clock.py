@@ -26,5 +26,11 @@ class DeviceClock:
         return int(self.offset_us + (host_ns - self.epoch_ns) * self.rate / 1000.0)
 
     def host_ns(self, device_us: float) -> int:
-        """The first host instant at which the device clock reads device_us."""
-        return math.ceil(self.epoch_ns + (device_us - self.offset_us) * 1000.0 / self.rate)
+        """The first host instant at which the device clock reads device_us (the float inverse can
+        be a nanosecond off either way, so it is nudged until device_us reads exactly right)."""
+        host_ns = math.ceil(self.epoch_ns + (device_us - self.offset_us) * 1000.0 / self.rate)
+        while self.device_us(host_ns) < device_us:
+            host_ns += 1
+        while self.device_us(host_ns - 1) >= device_us:
+            host_ns -= 1
+        return host_ns

@@ -92,11 +92,11 @@ class RisDevice:
     # ------------------------------------------------------------------ requests
     def handle(self, msg: fp.Message, host_ns: int, arrival_ns: int | None = None) -> list[fp.Message]:
         """Replies to one well-formed frame that arrived (its last byte) at arrival_ns and is
-        processed at host_ns; a retransmission (same seq, same content) is answered from the
-        cache of the last DEDUP_DEPTH requests and not executed again."""
+        processed at host_ns; a retransmission (same seq, same content) of a request that changes
+        state is answered from the cache of the last DEDUP_DEPTH of them and not executed again."""
         self._arrival_ns = host_ns if arrival_ns is None else arrival_ns
         self.counters["rx_frames"] += 1
-        cached = self.cache.get(msg.seq)
+        cached = None if msg.TYPE in fp.READS else self.cache.get(msg.seq)
         if cached is not None and cached[0] == msg:
             self.counters["retransmits"] += 1
             return cached[1]
@@ -104,7 +104,7 @@ class RisDevice:
             self.busy -= 1
             return [self._nak(msg.TYPE, fp.NakCode.BUSY, msg.seq)]
         replies = self._execute(msg, host_ns)
-        if not (isinstance(replies[0], fp.Nak) and replies[0].code == fp.NakCode.BUSY):
+        if msg.TYPE not in fp.READS and not (isinstance(replies[0], fp.Nak) and replies[0].code == fp.NakCode.BUSY):
             self.cache[msg.seq] = (msg, replies)
             self.cache.move_to_end(msg.seq)
             while len(self.cache) > DEDUP_DEPTH:

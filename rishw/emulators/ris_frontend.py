@@ -3,7 +3,9 @@
 One thread runs an event loop over the ports: a frame is acted on only when its last byte
 would have arrived on a real wire (10 bit times a byte, 8N1) plus the processing delay, a
 reply reaches the host only when its last byte would have, and timed latches run at their
-device time (the loop wakes a little early and spins the last stretch, for accuracy).
+device time. The device acts at these modelled instants even when the loop gets to them late
+(the VM took the CPU, the garbage collector held the GIL); the loop wakes a little early and
+spins the last stretch so that it rarely does, and replies never leave before they are made.
 """
 
 from __future__ import annotations
@@ -169,9 +171,9 @@ class RisFrontend(SelectLoop):
             _, _, kind, port, payload = heapq.heappop(self._actions)
             if kind == "write":
                 port.write(payload)
-            elif kind == "frame":
+            elif kind == "frame":  # the device acts at its modelled instant, however late the loop is
                 msg, arrival = payload
-                for reply in self.device.handle(msg, now, arrival):
+                for reply in self.device.handle(msg, due, arrival):
                     self._transmit(port, reply, now)
             elif kind == "reject":
                 for reply in self.device.reject(payload):

@@ -17,6 +17,10 @@ from rishw.model import Link, Surface, direction
 from rishw.model.transients import SurfaceState, TransientModel
 
 
+SWITCH_AFTER_SEEN_NS = 1000  # a switch moved past what was seen goes this much later: the surface's
+                             # times are float seconds, which cannot tell 1 ns apart after 52 days
+
+
 class World:
     def __init__(self, surface: Surface | None = None, link: Link | None = None,
                  transient: TransientModel | None = None, limits: MotionLimits | None = None) -> None:
@@ -74,7 +78,7 @@ class World:
         """host_ns, or later if a measurement or an earlier switch has already taken the surface
         past it: what has been observed is never rewritten (hold the lock from this to apply)."""
         with self.lock:
-            return max(host_ns, self.observed_ns + 1, self.latches[-1]["host_ns"] if self.latches else 0)
+            return max(host_ns, self.observed_ns + SWITCH_AFTER_SEEN_NS, self.latches[-1]["host_ns"] if self.latches else 0)
 
     def apply(self, table: np.ndarray, host_ns: int, source: str = "", **info) -> None:
         """The surface takes `table` at host_ns (see earliest_switch_ns)."""
