@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from rishw.drivers.clock_sync import fit, lower_envelope
+from rishw.drivers.clock_sync import ClockHistory, fit, lower_envelope
 
 OFFSET_US, DRIFT_PPM, FLOOR_US = 123_456.0, 50.0, 10.0
 
@@ -15,7 +15,8 @@ def samples(seconds: float, per_s: float = 20.0, seed: int = 1) -> list[tuple[in
     delay_us = FLOOR_US + rng.exponential(60.0, host.size) + (rng.random(host.size) < 0.1) * rng.exponential(2000.0, host.size)
     true_host_ns = host + delay_us * 1000
     device = np.floor(OFFSET_US + (true_host_ns - 5_000_000_000) * (1 + DRIFT_PPM * 1e-6) / 1000).astype(np.int64)
-    return [(int(h), int(h + 400_000), int(d)) for h, d in zip(host, device)]
+    latest = true_host_ns + 100_000 + rng.exponential(60_000.0, host.size)  # processing, then the way back
+    return [(int(h), int(t), int(d)) for h, t, d in zip(host, latest, device)]
 
 
 def true_device_us(host_ns: int) -> float:
@@ -30,8 +31,6 @@ def test_finds_the_delay_floor_through_a_heavy_tail():
     ahead = pts[-1][0] + 200_000_000
     error = f.device_us(ahead) - true_device_us(ahead)  # the fit is late by the floor it cannot observe
     assert FLOOR_US - 2 < error < FLOOR_US + 3
-    least_squares = np.polyfit([p[0] / 1e3 for p in pts], [p[2] for p in pts], 1)
-    assert np.polyval(least_squares, ahead / 1e3) - true_device_us(ahead) > 100, "the tail fools least squares"
     assert f.host_ns(f.device_us(ahead)) == pytest.approx(ahead, abs=2)
 
 
@@ -42,6 +41,17 @@ def test_the_line_runs_under_every_point_and_touches_the_hull():
     slope, intercept = lower_envelope(x, y)
     gap = y - (intercept + slope * x)
     assert gap.min() > -1e-6 and np.sum(np.abs(gap) < 1e-6) >= 2
+
+
+def test_equal_host_instants_keep_the_lowest_point_under_the_line():
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        x = rng.integers(0, 6, 12).astype(float)
+        if np.ptp(x) == 0:
+            continue
+        y = rng.integers(0, 50, 12).astype(float)
+        slope, intercept = lower_envelope(x, y)
+        assert np.min(y - (intercept + slope * x)) > -1e-9
 
 
 def test_a_short_history_fits_the_offset_only():
@@ -55,3 +65,35 @@ def test_a_short_history_fits_the_offset_only():
 def test_one_sample_is_not_a_fit():
     with pytest.raises(ValueError, match="at least two"):
         fit(samples(1.0)[:1])
+
+
+def test_history_keeps_its_window():
+    history = ClockHistory(window_s=10)
+    for p in samples(30):
+        assert history.add(p) == "added"
+    span_s = (history.samples[-1][0] - history.samples[0][0]) / 1e9
+    assert 9.5 < span_s <= 10
+
+
+def test_one_wrong_reading_is_held_back_and_dropped():
+    pts = samples(30)
+    history = ClockHistory()
+    for p in pts[:-100]:
+        history.add(p)
+    h, late, d = pts[-100]
+    assert history.add((h, late, d - 3000)) == "held", "3 ms low: a stale or garbled reading"
+    for p in pts[-99:]:
+        assert history.add(p) == "added"
+    assert history.fit() == fit(pts[:-100] + pts[-99:])
+
+
+def test_a_restarted_clock_starts_a_new_history():
+    pts = samples(10)
+    history = ClockHistory()
+    for p in pts[:100]:
+        history.add(p)
+    restart_us = pts[100][2]
+    after = [(h, late, d - restart_us) for h, late, d in pts[100:]]  # counts from 0 again
+    assert history.add(after[0]) == "held"
+    assert history.add(after[1]) == "restarted"
+    assert list(history.samples) == after[:2]

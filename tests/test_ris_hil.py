@@ -221,8 +221,8 @@ def test_clock_fit_tracks_the_device_and_starts_afresh_after_a_restart():
 
         fit = ris.sync_clock(32)
         assert fit.samples == 32
-        assert -150 < error_us(fit) < 400, "never much early (bounds are true), late by the link's delay floor"
+        assert -20 < error_us(fit) < 400, "never early (the bounds are true), late by the link's delay floor"
         backdoor.call("reset")  # a brown-out: the device clock counts from its offset again
         fit = ris.sync_clock(8)
         assert fit.samples == 8, "the history from before the restart is dropped"
-        assert -150 < error_us(fit) < 400
+        assert -20 < error_us(fit) < 400

@@ -16,6 +16,7 @@ link; every estimate is late by it (about 10 us through a pty).
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,11 +44,20 @@ class ClockFit:
 
 
 MIN_BASELINE_US = 2e6  # below this the drift is not estimated: the delay floor's jitter would dominate it
+MAX_DRIFT = 1e-3  # no crystal is off by more (typical: 20-100 ppm)
+
+
+def consistent(a: tuple, b: tuple) -> bool:
+    """Could one running clock have read sample a and then sample b? Each reading was stamped
+    between its host bounds, so the device time between them is bounded from both sides."""
+    elapsed_us = b[2] - a[2]
+    return ((b[0] - a[1]) / 1000.0 * (1 - MAX_DRIFT) - 1 <= elapsed_us
+            <= (b[1] - a[0]) / 1000.0 * (1 + MAX_DRIFT) + 1)
 
 
 def lower_envelope(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     """(slope, intercept) of the line under all points (x, y) with the least summed gap to them."""
-    order = np.argsort(x, kind="stable")
+    order = np.lexsort((y, x))  # by x, the lowest first among equal x
     hull: list[tuple[float, float]] = []
     for px, py in zip(x[order], y[order]):  # lower hull, Andrew's monotone chain
         while len(hull) >= 2:
@@ -84,3 +94,37 @@ def fit(samples: list[tuple[int, int, int]]) -> ClockFit:
         rate, offset = lower_envelope(x, y)
     delay = float(np.mean(y - (offset + rate * x)))
     return ClockFit(ref, float(offset), float(rate), delay, len(arr))
+
+
+class ClockHistory:
+    """The round trips of one running device clock over the last window_s, for fit().
+
+    One wrong reading would pull the fit's line under it, so a reading that no running clock
+    could have given after the last one is held back: dropped if the next reading agrees with
+    the history, and the start of a new history if the next agrees with it instead (the device
+    restarted its clock: a reset, a brown-out).
+    """
+
+    def __init__(self, window_s: float = 60.0) -> None:
+        self.window_ns = window_s * 1e9
+        self.samples: deque[tuple[float, float, int]] = deque()
+        self.held: tuple | None = None
+
+    def add(self, sample: tuple[float, float, int]) -> str:
+        """Returns what became of it: "added", "held" or "restarted"."""
+        if not self.samples or consistent(self.samples[-1], sample):
+            outcome = "added"
+            self.samples.append(sample)
+        elif self.held is not None and consistent(self.held, sample):
+            outcome = "restarted"
+            self.samples = deque([self.held, sample])
+        else:
+            self.held = sample
+            return "held"
+        self.held = None
+        while self.samples[0][0] < sample[0] - self.window_ns:
+            self.samples.popleft()
+        return outcome
+
+    def fit(self) -> ClockFit:
+        return fit(list(self.samples))

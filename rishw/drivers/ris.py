@@ -20,7 +20,7 @@ import serial
 import structlog
 
 import firmware_protocol as fp
-from rishw.drivers.clock_sync import ClockFit, fit
+from rishw.drivers.clock_sync import ClockFit, ClockHistory
 from rishw.errors import RishwError
 
 log = structlog.get_logger("rishw.drivers.ris")
@@ -107,7 +107,7 @@ class RisController:
         self._decoder = fp.StreamDecoder()
         self._inbox: list[fp.Message] = []
         self.rx_ns = 0  # CLOCK_MONOTONIC of the last read from the port
-        self.clock_samples: deque[tuple[float, float, int]] = deque()  # TIME round trips, see sync_clock
+        self.clock_history = ClockHistory(CLOCK_WINDOW_S)  # TIME round trips, see sync_clock
         self.clock: ClockFit | None = None  # the latest fit of the device clock
         self._seq = int(time.monotonic_ns() // 1000) & 0xFFFF  # not 0 after every restart of the host
         self.log = log.bind(port=url)
@@ -249,7 +249,7 @@ class RisController:
         if self.port.timeout != timeout:
             self.port.timeout = timeout
         data = self.port.read(max(1, self.port.in_waiting))
-        if data and self.port.in_waiting:
+        while data and self.port.in_waiting:  # socket:// says 1 for "some", a serial port the count
             data += self.port.read(self.port.in_waiting)
         self.rx_ns = time.monotonic_ns()
         for msg in self._decoder.feed(data):
@@ -382,12 +382,11 @@ class RisController:
 
         A sample is (host instant the request's last byte reached the device at the earliest,
         latest, device reading): the clock is read just before the write, which is then a true
-        lower bound even if the write is preempted, and the reply's bound is the read that
-        delivered it. A round trip that times out is simply not a sample. A reading below the
-        last one means the device restarted its clock (a reset, a brown-out): the history from
-        before it is dropped.
+        lower bound even if the write is preempted; the latest bound is the read that delivered
+        the reply. ClockHistory holds back readings at odds with the history.
         """
         byte_ns = 10e9 / self.baudrate
+        replies = 0
         for _ in range(samples):
             seq = self.next_seq()
             frame = fp.encode(fp.Time(seq=seq))
@@ -400,16 +399,17 @@ class RisController:
                 continue
             if not isinstance(reply, fp.TimeReply):
                 continue
-            if self.clock_samples and reply.t_us < self.clock_samples[-1][2]:
+            replies += 1
+            sample = (written + len(frame) * byte_ns, self.rx_ns - len(fp.encode(reply)) * byte_ns, reply.t_us)
+            outcome = self.clock_history.add(sample)
+            if outcome == "restarted":
                 self.log.warning("ris clock restarted, clock history dropped", device_us=reply.t_us)
-                self.clock_samples.clear()
-            self.clock_samples.append((written + len(frame) * byte_ns, self.rx_ns - len(fp.encode(reply)) * byte_ns,
-                                       reply.t_us))
-        while self.clock_samples and self.clock_samples[0][0] < time.monotonic_ns() - CLOCK_WINDOW_S * 1e9:
-            self.clock_samples.popleft()
-        if len(self.clock_samples) < 2:
-            raise RisTimeoutError(f"RIS controller at {self.url}: too few TIME replies to estimate its clock")
-        self.clock = fit(list(self.clock_samples))
+            elif outcome == "held":
+                self.log.info("ris clock reading at odds with its history, held back", device_us=reply.t_us)
+        if samples and not replies or len(self.clock_history.samples) < 2:
+            raise RisTimeoutError(f"RIS controller at {self.url}: too few TIME replies ({replies} of {samples}) "
+                                  f"to estimate its clock; check the link")
+        self.clock = self.clock_history.fit()
         return self.clock
 
     # ------------------------------------------------------------------ plans
