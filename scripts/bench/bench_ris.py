@@ -7,9 +7,10 @@
    against the host clock, the emulated crystal drifting by 50 ppm, after 20 s of clock history
    and with 20 TIME round trips a second from then on, over --duration seconds
    (60 by default); side by side with the baseline of host-timed latches (sleep to the deadline,
-   then write WRITE_ROW + latch). Errors are actual latch instants (the emulator's record on the
-   shared CLOCK_MONOTONIC) minus targets. A timed latch takes effect at its device time, as the
-   MCU's timer compare strobes it; how late the emulator's loop got round to it is printed apart.
+   less the frame's wire time, then write WRITE_ROW + latch). Errors are actual latch instants
+   (the emulator's record on the shared CLOCK_MONOTONIC) minus targets. A timed latch takes effect
+   at its device time, as the MCU's timer compare strobes it (PROTOCOL.md), so the device-timed
+   error is the clock fit's; how late the emulator's loop got round to it is printed apart.
 Run: python scripts/bench/bench_ris.py [--duration 60]
 """
 
@@ -57,11 +58,13 @@ SYNC_FIRST_S = 20.0
 def latch_accuracy(duration_s: float, drift_ppm: float = 50.0, period_s: float = 0.1) -> None:
     with emulator("--drift-ppm", str(drift_ppm)) as (ep, _), RisController(ep["ris"]) as ris, \
             BackdoorClient(ep["backdoor"]) as backdoor:
-        deadline = time.monotonic() + SYNC_FIRST_S  # clock history first, as the daemon keeps it all along
+        deadline = time.monotonic() + SYNC_FIRST_S  # clock history first: a session must have 20 s of it
         while time.monotonic() < deadline:
             fit = ris.sync_clock(2)
             time.sleep(period_s)
         rows = [np.zeros(16, dtype=np.uint8), np.ones(16, dtype=np.uint8)]
+        frame = fp.encode(fp.WriteRow(row=1, data=fp.pack_row(rows[0], 1), latch=True, seq=0x1234))
+        wire_ns = len(frame) * 10e9 / ris.baudrate  # the baseline writes this much early, to be fair
         targets_dev, targets_host_timed, requested_us = [], [], []
         start = time.monotonic_ns()
         end = start + int(duration_s * 1e9)
@@ -76,8 +79,8 @@ def latch_accuracy(duration_s: float, drift_ppm: float = 50.0, period_s: float =
                 requested_us.append(int(round(fit.device_us(target))))
                 ris.schedule(requested_us[-1], {0: rows[(i // 2) % 2]})
                 targets_dev.append(target)
-            else:  # baseline: the host sleeps to the deadline and writes
-                delay = (target - time.monotonic_ns()) / 1e9
+            else:  # baseline: the host sleeps to the deadline less the frame's wire time and writes
+                delay = (target - wire_ns - time.monotonic_ns()) / 1e9
                 if delay > 0:
                     time.sleep(delay)
                 ris.write_row(1, rows[(i // 2) % 2], latch=True)
@@ -97,9 +100,11 @@ def latch_accuracy(duration_s: float, drift_ppm: float = 50.0, period_s: float =
         for name, err in (("device-timed (SCHEDULE)", err_dev), ("host-timed (baseline)", err_host)):
             print(f"  {name:24s} n={len(err):4d}  median {np.median(err):+8.1f} us  p99 |err| "
                   f"{np.percentile(np.abs(err), 99):8.1f} us  max |err| {np.abs(err).max():8.1f} us")
-        print(f"  device-timed latches off their requested device time: {np.count_nonzero(late)} "
-              f"(max {late.max()} us); the emulator's loop reached them late by median {np.median(run_late):.1f} us, "
-              f"p99 {np.percentile(run_late, 99):.1f} us, max {run_late.max():.1f} us (the timer compare is not late)")
+        print(f"  the device-timed error is the clock fit's: the emulated timer compare strobed {len(late) - np.count_nonzero(late)}"
+              f" of {len(late)} at their device time (the others after a measurement had seen the surface); the "
+              f"emulator's loop got to them late by median {np.median(run_late):.1f} us, p99 "
+              f"{np.percentile(run_late, 99):.1f} us, max {run_late.max():.1f} us, which would be the error of a "
+              f"firmware that latched from its main loop as late as this emulator's")
         p99_dev, p99_host = np.percentile(np.abs(err_dev), 99), np.percentile(np.abs(err_host), 99)
         print(f"  p99 ratio baseline / device-timed: {p99_host / p99_dev:.1f}x; target p99 <= 50 us: "
               f"{'ok' if p99_dev <= 50 else 'MISSED'}")
