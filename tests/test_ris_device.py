@@ -8,6 +8,7 @@ import pytest
 import firmware_protocol as fp
 from rishw.emulators.clock import DeviceClock
 from rishw.emulators.ris_device import RisDevice
+from rishw.emulators.ris_frontend import RisFrontend
 from rishw.emulators.world import SWITCH_AFTER_SEEN_NS, World
 
 
@@ -134,3 +135,59 @@ def test_host_ns_is_the_first_instant_the_device_clock_reads_it():
     for t_us in np.random.default_rng(3).integers(2000, 10**11, 5000):
         host_ns = clock.host_ns(int(t_us))
         assert clock.device_us(host_ns) == t_us and clock.device_us(host_ns - 1) == t_us - 1
+
+
+class RecordingPort:
+    """Stands in for a pty: the front-end writes its replies here."""
+
+    def __init__(self) -> None:
+        self.sent = fp.StreamDecoder()
+        self.replies: list[fp.Message] = []
+
+    def fds(self) -> list[int]:
+        return [-1]
+
+    def write(self, data: bytes) -> None:
+        self.replies += self.sent.feed(data)
+
+    def close(self) -> None:
+        pass
+
+
+def run_all_due(frontend) -> None:
+    """Everything modelled up to now, even what is still on its way out."""
+    frontend._run_due()
+    for due, *_ in list(frontend._actions):
+        while time.monotonic_ns() < due:
+            pass
+        frontend._run_due()
+
+
+def test_requests_and_timed_latches_take_effect_in_the_order_of_their_instants(dev):
+    port = RecordingPort()
+    frontend = RisFrontend(dev, ports=[port])
+    try:
+        now = time.monotonic_ns()
+        dev.clock.restart(now - 1_000_000_000)  # powered on a second ago
+        t_dev = dev.clock.device_us(now - 10_000_000)
+        one(dev, fp.Schedule(t_us=t_dev + 5000, rows=((3, ROW1),), seq=1), now - 10_000_000)
+        # a CANCEL_SCHEDULE processed 1 ms before the latch's instant, and a loop late for both
+        frontend._schedule(dev.clock.host_ns(t_dev + 4000), "frame", port, (fp.CancelSchedule(seq=2), now))
+        run_all_due(frontend)
+        assert not dev.world.table().any(), "cancelled before its time: never latched"
+        assert [type(m) for m in port.replies] == [fp.Ack]
+    finally:
+        frontend.stop()
+
+
+def test_a_brown_out_loses_the_frames_not_yet_processed(dev):
+    port = RecordingPort()
+    frontend = RisFrontend(dev, ports=[port])
+    try:
+        now = time.monotonic_ns()
+        frontend._schedule(now - 1_000_000, "frame", port, (fp.WriteRow(row=0, data=ROW1, latch=True, seq=3), now))
+        frontend.brown_out()
+        run_all_due(frontend)
+        assert not dev.world.table().any() and port.replies == [] and dev.reset_cause == fp.RESET_BROWN_OUT
+    finally:
+        frontend.stop()

@@ -213,14 +213,16 @@ class RisDevice:
         times = [e.t_us for e in self.queue[:1]] + ([self.armed.t_us] if self.armed else [])
         return self.clock.host_ns(min(times)) if times else None
 
-    def due(self, host_ns: int) -> list[fp.Latched]:
-        """Run every timed latch whose device time has come; their events.
+    def due(self, host_ns: int, now_ns: int | None = None) -> list[fp.Latched]:
+        """Run every timed latch whose device time has come by host_ns; their events.
 
         The MCU's timer compare strobes the drivers at the entry's own device time, whenever the
-        emulator gets round to it: how late it did (run_late_ns in the World's log) is the
-        emulator's, not the device's. Only if a measurement has already seen the surface after
-        that instant does the latch take effect later, and LATCHED says when.
+        emulator gets round to it (at now_ns): how late it did (run_late_ns in the World's log)
+        is the emulator's, not the device's. Only if a measurement has already seen the surface
+        after that instant does the latch take effect later, and LATCHED says when. A LATCH_AT
+        that finds nothing staged latches nothing and reports it all the same.
         """
+        now_ns = host_ns if now_ns is None else now_ns
         now_us = self.clock.device_us(host_ns)
         events = []
         while True:
@@ -231,13 +233,11 @@ class RisDevice:
             entry = min(ready)
             if entry is self.armed:
                 self.armed = None
-                if not self.dirty:
-                    continue
                 source = "latch_at"
             else:
                 self.queue.pop(0)
                 source = "schedule"
             at_ns = self.clock.host_ns(entry.t_us)
-            t_us = self._latch(entry.rows, at_ns, source, entry.seq, run_late_ns=host_ns - at_ns)
+            t_us = self._latch(entry.rows, at_ns, source, entry.seq, run_late_ns=now_ns - at_ns)
             events.append(fp.Latched(t_us=t_us, crc=fp.table_crc(self.packed(self.active)),
                                      queue_len=len(self.queue) + (self.armed is not None), seq=entry.seq))

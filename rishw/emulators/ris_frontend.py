@@ -24,7 +24,6 @@ from rishw.emulators.ris_device import RisDevice
 
 SPIN_NS = 1_500_000  # wake this early for a timed latch, then spin
 ACTION_SPIN_NS = 300_000  # and this early for any other action (frame processing, a reply due)
-LATCH_GUARD_NS = 1_000_000  # no other work is started this close before a timed latch
 
 
 def realtime_priority(priority: int = 10) -> bool:
@@ -85,12 +84,12 @@ class RisFrontend(SelectLoop):
             timeout = None if deadline is None else max(0.0, (deadline - now) / 1e9)
             readable = self.wait([fd for p in self.ports for fd in p.fds()], timeout)
             woke = time.monotonic_ns()  # bytes became readable no later than this
-            self._run_commands()
             for p in self.ports:
                 for fd in p.fds():
                     if fd in readable:
                         self._receive(p, fd, woke)
             self._run_due()
+            self._run_commands()  # a backdoor request happens now, after everything due before it
 
     def _run_commands(self) -> None:
         while True:
@@ -148,14 +147,12 @@ class RisFrontend(SelectLoop):
             self.device.count_bad_frame(err)
 
     def _run_due(self) -> None:
-        """Do what is due, spinning the last stretch to each instant; a timed latch goes first."""
+        """Do what is due in the order of its modelled instants, spinning the last stretch to each."""
         while True:
             now = time.monotonic_ns()
             latch = self.device.next_due_ns()
             action = self._actions[0][0] if self._actions else None
-            # like a timer interrupt on the MCU, a latch close at hand goes before other work
-            latch_next = latch is not None and (action is None or latch - now <= SPIN_NS
-                                                or latch <= action + LATCH_GUARD_NS)
+            latch_next = latch is not None and (action is None or latch <= action)
             due = latch if latch_next else action
             if due is None or due - now > (SPIN_NS if latch_next else ACTION_SPIN_NS):
                 return
@@ -163,7 +160,7 @@ class RisFrontend(SelectLoop):
                 pass
             now = time.monotonic_ns()
             if latch_next:
-                for event in self.device.due(now):
+                for event in self.device.due(due, now):
                     for p in self.ports:
                         if p.fds():
                             self._transmit(p, event, now)
@@ -207,4 +204,9 @@ class RisFrontend(SelectLoop):
             p.plug()
 
     def brown_out(self) -> None:
+        """The MCU loses its RAM: frames received and not yet processed go with it."""
+        self._actions = [a for a in self._actions if a[2] == "write"]
+        heapq.heapify(self._actions)
+        for decoder in self._decoders.values():
+            decoder.reset()
         self.device.brown_out(time.monotonic_ns())
