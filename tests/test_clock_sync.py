@@ -71,8 +71,9 @@ def test_history_keeps_its_window():
     history = ClockHistory(window_s=10)
     for p in samples(30):
         assert history.add(p) == "added"
+    history.fit(now_ns=history.samples[-1][0] + 5e9)
     span_s = (history.samples[-1][0] - history.samples[0][0]) / 1e9
-    assert 9.5 < span_s <= 10
+    assert 4.5 < span_s <= 5
 
 
 def test_one_wrong_reading_is_held_back_and_dropped():
@@ -84,7 +85,19 @@ def test_one_wrong_reading_is_held_back_and_dropped():
     assert history.add((h, late, d - 3000)) == "held", "3 ms low: a stale or garbled reading"
     for p in pts[-99:]:
         assert history.add(p) == "added"
-    assert history.fit() == fit(pts[:-100] + pts[-99:])
+    assert history.fit(pts[-1][0]) == fit(pts[:-100] + pts[-99:])
+
+
+def test_two_wrong_readings_that_disagree_are_both_dropped():
+    pts = samples(10)
+    history = ClockHistory()
+    for p in pts[:100]:
+        history.add(p)
+    (h1, l1, d1), (h2, l2, d2) = pts[100:102]
+    assert history.add((h1, l1, d1 - 3000)) == "held"
+    assert history.add((h2, l2, d2 + 9000)) == "held"
+    assert history.add(pts[102]) == "added" and history.held is None
+    assert list(history.samples) == pts[:100] + [pts[102]]
 
 
 def test_a_restarted_clock_starts_a_new_history():

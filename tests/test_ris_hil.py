@@ -226,3 +226,9 @@ def test_clock_fit_tracks_the_device_and_starts_afresh_after_a_restart():
         fit = ris.sync_clock(8)
         assert fit.samples == 8, "the history from before the restart is dropped"
         assert -20 < error_us(fit) < 400
+
+
+def test_clock_sync_survives_a_link_faster_than_its_baud():
+    """A USB-CDC device ignores the baud: the wire time the host assumes is too long."""
+    with emulator("--baud", "1000000") as (endpoints, _), RisController(endpoints["ris"], 115200) as ris:
+        assert ris.sync_clock(16).samples == 16, "no reading held back as impossible"

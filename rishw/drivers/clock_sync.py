@@ -48,8 +48,9 @@ MAX_DRIFT = 1e-3  # no crystal is off by more (typical: 20-100 ppm)
 
 
 def consistent(a: tuple, b: tuple) -> bool:
-    """Could one running clock have read sample a and then sample b? Each reading was stamped
-    between its host bounds, so the device time between them is bounded from both sides."""
+    """Could one running clock have read sample a and then sample b? Each reading was taken
+    between its request's sending and its reply's reading, whatever the link's speed, so the
+    device time between them is bounded from both sides."""
     elapsed_us = b[2] - a[2]
     return ((b[0] - a[1]) / 1000.0 * (1 - MAX_DRIFT) - 1 <= elapsed_us
             <= (b[1] - a[0]) / 1000.0 * (1 + MAX_DRIFT) + 1)
@@ -74,9 +75,10 @@ def lower_envelope(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     raise ValueError("a lower envelope needs samples at two or more host instants")
 
 
-def fit(samples: list[tuple[int, int, int]]) -> ClockFit:
-    """samples: (host_ns the request's last byte reached the device at the earliest, host_ns at
-    the latest, device_us it read then). Only the earliest bound enters the fit.
+def fit(samples: list[tuple[int, int, int]], lead_ns: float = 0.0) -> ClockFit:
+    """samples: (host_ns the request was sent, host_ns its reply was read, device_us read); the
+    reading was taken no earlier than sending plus lead_ns (the request's wire time). Only that
+    earliest bound enters the fit.
 
     Over less than MIN_BASELINE_US of host time only the offset is fitted (rate 1): a few us of
     jitter over 0.1 s would otherwise mean tens of ppm of error in the rate, worse than a
@@ -85,6 +87,7 @@ def fit(samples: list[tuple[int, int, int]]) -> ClockFit:
     if len(samples) < 2:
         raise ValueError("a clock fit needs at least two samples")
     arr = np.array(samples, dtype=np.float64)
+    arr[:, 0] += lead_ns
     ref = int(arr[:, 0].min())
     x = (arr[:, 0] - ref) / 1000.0  # us
     y = arr[:, 2]
@@ -97,7 +100,7 @@ def fit(samples: list[tuple[int, int, int]]) -> ClockFit:
 
 
 class ClockHistory:
-    """The round trips of one running device clock over the last window_s, for fit().
+    """The round trips of one running device clock (as for fit()) over the last window_s.
 
     One wrong reading would pull the fit's line under it, so a reading that no running clock
     could have given after the last one is held back: dropped if the next reading agrees with
@@ -122,9 +125,10 @@ class ClockHistory:
             self.held = sample
             return "held"
         self.held = None
-        while self.samples[0][0] < sample[0] - self.window_ns:
-            self.samples.popleft()
         return outcome
 
-    def fit(self) -> ClockFit:
-        return fit(list(self.samples))
+    def fit(self, now_ns: float, lead_ns: float = 0.0) -> ClockFit:
+        """Forgets what is older than the window at now_ns and fits the rest."""
+        while self.samples and self.samples[0][0] < now_ns - self.window_ns:
+            self.samples.popleft()
+        return fit(list(self.samples), lead_ns)

@@ -380,13 +380,12 @@ class RisController:
     def sync_clock(self, samples: int = 16) -> ClockFit:
         """Add `samples` TIME round trips to the clock history (its last CLOCK_WINDOW_S) and fit it.
 
-        A sample is (host instant the request's last byte reached the device at the earliest,
-        latest, device reading): the clock is read just before the write, which is then a true
-        lower bound even if the write is preempted; the latest bound is the read that delivered
-        the reply. ClockHistory holds back readings at odds with the history.
+        A sample is (host clock just before the write, host clock at the read that delivered
+        the reply, device reading): bounds of the reading's instant even if the write is
+        preempted or the link is faster than its baud. The fit adds the request's wire time to
+        the first. ClockHistory holds back readings at odds with the history.
         """
-        byte_ns = 10e9 / self.baudrate
-        replies = 0
+        replies = accepted = 0
         for _ in range(samples):
             seq = self.next_seq()
             frame = fp.encode(fp.Time(seq=seq))
@@ -400,16 +399,23 @@ class RisController:
             if not isinstance(reply, fp.TimeReply):
                 continue
             replies += 1
-            sample = (written + len(frame) * byte_ns, self.rx_ns - len(fp.encode(reply)) * byte_ns, reply.t_us)
-            outcome = self.clock_history.add(sample)
+            outcome = self.clock_history.add((written, self.rx_ns, reply.t_us))
+            accepted += outcome != "held"
             if outcome == "restarted":
                 self.log.warning("ris clock restarted, clock history dropped", device_us=reply.t_us)
             elif outcome == "held":
                 self.log.info("ris clock reading at odds with its history, held back", device_us=reply.t_us)
-        if samples and not replies or len(self.clock_history.samples) < 2:
-            raise RisTimeoutError(f"RIS controller at {self.url}: too few TIME replies ({replies} of {samples}) "
-                                  f"to estimate its clock; check the link")
-        self.clock = self.clock_history.fit()
+        if samples and not replies:
+            raise RisTimeoutError(f"RIS controller at {self.url}: no reply to {samples} TIME requests; check the link")
+        if samples and not accepted:
+            raise RisStateError(f"RIS controller at {self.url}: its clock readings disagree with their history (the "
+                                f"device may have restarted); synchronise again to confirm")
+        try:
+            lead_ns = len(fp.encode(fp.Time(seq=0))) * 10e9 / self.baudrate
+            self.clock = self.clock_history.fit(time.monotonic_ns(), lead_ns)
+        except ValueError:
+            raise RisTimeoutError(f"RIS controller at {self.url}: too few TIME replies to estimate its clock; "
+                                  f"synchronise with more samples") from None
         return self.clock
 
     # ------------------------------------------------------------------ plans
