@@ -78,7 +78,9 @@ class World:
         """host_ns, or later if a measurement or an earlier switch has already taken the surface
         past it: what has been observed is never rewritten (hold the lock from this to apply)."""
         with self.lock:
-            return max(host_ns, self.observed_ns + SWITCH_AFTER_SEEN_NS, self.latches[-1]["host_ns"] if self.latches else 0)
+            if host_ns <= self.observed_ns:
+                host_ns = self.observed_ns + SWITCH_AFTER_SEEN_NS
+            return max(host_ns, self.latches[-1]["host_ns"] if self.latches else 0)
 
     def apply(self, table: np.ndarray, host_ns: int, source: str = "", **info) -> None:
         """The surface takes `table` at host_ns (see earliest_switch_ns)."""
