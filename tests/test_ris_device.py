@@ -163,31 +163,31 @@ def run_all_due(frontend) -> None:
         frontend._run_due()
 
 
-def test_requests_and_timed_latches_take_effect_in_the_order_of_their_instants(dev):
+@pytest.fixture
+def frontend(dev):
     port = RecordingPort()
     frontend = RisFrontend(dev, ports=[port])
-    try:
-        now = time.monotonic_ns()
-        dev.clock.restart(now - 1_000_000_000)  # powered on a second ago
-        t_dev = dev.clock.device_us(now - 10_000_000)
-        one(dev, fp.Schedule(t_us=t_dev + 5000, rows=((3, ROW1),), seq=1), now - 10_000_000)
-        # a CANCEL_SCHEDULE processed 1 ms before the latch's instant, and a loop late for both
-        frontend._schedule(dev.clock.host_ns(t_dev + 4000), "frame", port, (fp.CancelSchedule(seq=2), now))
-        run_all_due(frontend)
-        assert not dev.world.table().any(), "cancelled before its time: never latched"
-        assert [type(m) for m in port.replies] == [fp.Ack]
-    finally:
-        frontend.stop()
+    yield frontend, port
+    frontend.stop()
 
 
-def test_a_brown_out_loses_the_frames_not_yet_processed(dev):
-    port = RecordingPort()
-    frontend = RisFrontend(dev, ports=[port])
-    try:
-        now = time.monotonic_ns()
-        frontend._schedule(now - 1_000_000, "frame", port, (fp.WriteRow(row=0, data=ROW1, latch=True, seq=3), now))
-        frontend.brown_out()
-        run_all_due(frontend)
-        assert not dev.world.table().any() and port.replies == [] and dev.reset_cause == fp.RESET_BROWN_OUT
-    finally:
-        frontend.stop()
+def test_requests_and_timed_latches_take_effect_in_the_order_of_their_instants(dev, frontend):
+    frontend, port = frontend
+    now = time.monotonic_ns()
+    dev.clock.restart(now - 1_000_000_000)  # powered on a second ago
+    t_dev = dev.clock.device_us(now - 10_000_000)
+    one(dev, fp.Schedule(t_us=t_dev + 5000, rows=((3, ROW1),), seq=1), now - 10_000_000)
+    # a CANCEL_SCHEDULE processed 1 ms before the latch's instant, and a loop late for both
+    frontend._schedule(dev.clock.host_ns(t_dev + 4000), "frame", port, (fp.CancelSchedule(seq=2), now))
+    run_all_due(frontend)
+    assert not dev.world.table().any(), "cancelled before its time: never latched"
+    assert [type(m) for m in port.replies] == [fp.Ack]
+
+
+def test_a_brown_out_loses_the_frames_not_yet_processed(dev, frontend):
+    frontend, port = frontend
+    now = time.monotonic_ns()
+    frontend._schedule(now - 1_000_000, "frame", port, (fp.WriteRow(row=0, data=ROW1, latch=True, seq=3), now))
+    frontend.brown_out()
+    run_all_due(frontend)
+    assert not dev.world.table().any() and port.replies == [] and dev.reset_cause == fp.RESET_BROWN_OUT
