@@ -28,6 +28,7 @@ import canopen
 from rishw import cia402 as p
 from rishw.priority import raise_thread_priority
 from rishw.drivers.turntable.base import PositionSample, Turntable, TurntableError, TurntableFault, TurntableStatus
+from rishw.drivers.turntable.can_writer import OneWriterNetwork
 
 HOST_NODE_ID = 0x7F
 NMT_OPERATIONAL, NMT_BOOT_UP = 0x05, 0x00
@@ -122,7 +123,7 @@ class Cia402Turntable(Turntable):
 
     # ------------------------------------------------------------------ set-up
     def open(self) -> None:
-        self.network = canopen.Network()
+        self.network = OneWriterNetwork()
         try:
             self.network.connect(interface=self.interface, channel=self.channel, bitrate=self.bitrate,
                                  **self.bus_kwargs)
@@ -320,6 +321,13 @@ class Cia402Turntable(Turntable):
         network = self.network
         self.cyclic_priority = raise_thread_priority(fifo=20, why="CiA 402 SYNC and host heartbeat")
         sync_ns, beat_ns = int(self.sync_period_s * 1e9), self.heartbeat_ms * 1_000_000
+        network.become_writer()  # every frame from here: no lock shared with a thread of lower priority
+        try:
+            self._cycle(network, sync_ns, beat_ns)
+        finally:
+            network.stop_writing()
+
+    def _cycle(self, network: OneWriterNetwork, sync_ns: int, beat_ns: int) -> None:
         next_sync = next_beat = time.monotonic_ns()
         while self._running:
             now = time.monotonic_ns()
@@ -338,7 +346,7 @@ class Cia402Turntable(Turntable):
             except Exception as exc:  # noqa: BLE001 - the adapter is gone: say so once, keep the schedule
                 self._link_lost(f"CAN send failed ({type(exc).__name__}: {exc})")
                 time.sleep(0.1)
-            time.sleep(max(0.0, (min(next_sync, next_beat) - time.monotonic_ns()) / 1e9))
+            network.write_until(min(next_sync, next_beat))  # the SDO and NMT frames of other threads meanwhile
 
     def _watch(self) -> None:
         """The drive's heartbeat: missing for drive_timeout_ms means the drive or the bus is gone;
