@@ -26,6 +26,7 @@ SCHEMA: dict[str, tuple[str, ...]] = {
     "transient": ("switch_time_s", "droop_per_flip", "recovery_s", "margin_min", "margin_max",
                   "unbiased_amplitude", "seed", "enabled"),
     "ris": ("port", "baud", "timeout_s", "retries", "reconnect_s"),
+    "powermeter": ("resource", "backend", "timeout_ms"),
     "turntable": ("kind", "channel", "interface", "bitrate", "node_id", "counts_per_deg", "gear_ratio", "port", "baud",
                   "min_deg", "max_deg", "max_speed_deg_s", "speed_presets", "sync_period_s", "heartbeat_ms",
                   "consumer_ms", "drive_heartbeat_ms", "drive_timeout_ms", "sample_time_index", "standstill_deg_s"),

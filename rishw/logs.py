@@ -1,11 +1,19 @@
-"""structlog set-up: a console renderer on stderr for people, JSON lines for run files."""
+"""structlog set-up: a console renderer on stderr for people, JSON lines for run files.
+
+A run's event log is a sink (`add_sink`): it receives every event at info and above, whatever
+the console shows (`--quiet` quiets the console, not the run's record).
+"""
 
 from __future__ import annotations
 
 import logging
 import sys
+from datetime import datetime, timezone
 
 import structlog
+
+_sinks: list = []
+_LEVELS = {name: getattr(logging, name.upper()) for name in ("debug", "info", "warning", "error", "critical")}
 
 
 class _CurrentStderr:
@@ -18,14 +26,48 @@ class _CurrentStderr:
         sys.stderr.flush()
 
 
+def add_sink(fn) -> None:
+    """fn(event_dict) for every event logged from now on (a copy; keep it short)."""
+    _sinks.append(fn)
+
+
+def remove_sink(fn) -> None:
+    if fn in _sinks:
+        _sinks.remove(fn)
+
+
+def _tee(console_level: int = 0):
+    def tee(logger, method, event_dict):
+        if _sinks:
+            record = {"level": method, **event_dict}
+            record.setdefault("timestamp", datetime.now(timezone.utc).isoformat())
+            for sink in list(_sinks):
+                sink(record)
+        if _LEVELS.get(event_dict.get("level", method), logging.INFO) < console_level:
+            raise structlog.DropEvent
+        return event_dict
+    tee.rishw_tee = True
+    return tee
+
+
+def ensure_sinks_fed() -> None:
+    """Sinks receive events even where structlog was set up by someone else (a script, a test):
+    the tee goes first in its processors if it is not there yet."""
+    processors = structlog.get_config()["processors"]
+    if not any(getattr(p, "rishw_tee", False) for p in processors):
+        structlog.configure(processors=[_tee()] + list(processors))
+
+
 def configure(level: str = "info", json: bool = False, stream=None) -> None:
-    processors = [structlog.processors.add_log_level, structlog.processors.TimeStamper(fmt="iso", utc=True)]
+    console_level = getattr(logging, level.upper())
+    processors = [structlog.processors.add_log_level, structlog.processors.TimeStamper(fmt="iso", utc=True),
+                  _tee(console_level)]
     renderer = structlog.processors.JSONRenderer() if json else structlog.dev.ConsoleRenderer(colors=False)
     logging.basicConfig(level=logging.WARNING, stream=_CurrentStderr(), force=True,
                         format="%(asctime)s [%(levelname)-7s] %(name)s: %(message)s")  # canopen, pyvisa
     structlog.configure(
         processors=processors + [renderer],
-        wrapper_class=structlog.make_filtering_bound_logger(getattr(logging, level.upper())),
+        wrapper_class=structlog.make_filtering_bound_logger(min(console_level, logging.INFO)),
         logger_factory=structlog.PrintLoggerFactory(stream or _CurrentStderr()),
         cache_logger_on_first_use=False,
     )

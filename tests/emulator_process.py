@@ -1,48 +1,5 @@
-"""Start `rishw emulate` as a process of its own and read its endpoints line (no sleeps).
+"""The tests start the emulated chamber as `rishw run --emulated` does."""
 
-Bounded: the start has a timeout, and the emulator's stderr is read all the time by a thread
-(a full pipe would block the emulator; what it said is shown when it fails to start).
-"""
+from rishw.emulators.process import emulator
 
-from __future__ import annotations
-
-import json
-import os
-import queue
-import signal
-import subprocess
-import sys
-import threading
-from contextlib import contextmanager
-
-
-def _pump(stream, into) -> None:
-    for line in stream:
-        into(line)
-    into("")  # end of stream
-
-
-@contextmanager
-def emulator(*args: str, timeout: float = 30.0, start_timeout: float = 60.0):
-    proc = subprocess.Popen([sys.executable, "-m", "rishw", "emulate", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    stderr: list[str] = []
-    lines: queue.Queue = queue.Queue()
-    threading.Thread(target=_pump, args=(proc.stderr, stderr.append), daemon=True).start()
-    threading.Thread(target=_pump, args=(proc.stdout, lines.put), daemon=True).start()
-    try:
-        try:
-            line = lines.get(timeout=start_timeout)
-        except queue.Empty:
-            raise RuntimeError(f"rishw emulate did not start within {start_timeout:g} s: {''.join(stderr)}") from None
-        if not line.strip():
-            raise RuntimeError(f"rishw emulate did not start: {''.join(stderr)}")
-        yield json.loads(line), proc
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+__all__ = ["emulator"]

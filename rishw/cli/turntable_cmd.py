@@ -12,15 +12,11 @@ import time
 
 from rishw.cli.common import add_surface_flags, load_config, print_json
 from rishw.drivers.turntable import TurntableError, TurntableFault
+from rishw.drivers.turntable.factory import checked, make_turntable
 from rishw.errors import ConfigError
 from rishw.interrupts import Interrupted, signals_raise
 from rishw.priority import raise_thread_priority
 
-NUMBER_KEYS = ("min_deg", "max_deg", "max_speed_deg_s", "counts_per_deg", "gear_ratio", "sync_period_s",
-               "standstill_deg_s")
-INT_KEYS = ("bitrate", "node_id", "baud", "heartbeat_ms", "consumer_ms", "drive_heartbeat_ms", "drive_timeout_ms",
-            "sample_time_index")
-STRING_KEYS = ("kind", "channel", "interface", "port")
 STALLED_S = 0.3  # a jog whose table stands this long has stopped (a limit, a held drive)
 
 
@@ -50,54 +46,11 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_turntable)
 
 
-def _settings(cfg) -> dict:
-    """The [turntable] section, each value of the type its key needs."""
-    s = cfg.section("turntable")
-    for key, value in s.items():
-        where = cfg.sources[("turntable", key)]
-        if key in NUMBER_KEYS + INT_KEYS and (isinstance(value, bool) or not isinstance(value, (int, float))
-                                              or not math.isfinite(value)):
-            raise ConfigError(f"{where}: {value!r} must be a number")
-        if key in INT_KEYS and not isinstance(value, int):
-            raise ConfigError(f"{where}: {value!r} must be a whole number")
-        if key in STRING_KEYS and not isinstance(value, str):
-            raise ConfigError(f"{where}: {value!r} must be a string (in quotes)")
-        if key == "speed_presets" and not (isinstance(value, list) and value):
-            raise ConfigError(f"{where}: {value!r} must be a list of speeds in deg/s, for S1 .. S8")
-    if s.get("kind", "can") not in ("can", "serial"):
-        raise ConfigError(f"{cfg.sources[('turntable', 'kind')]}: {s['kind']!r} is not a turntable kind; "
-                          f"allowed: can, serial")
-    return s
-
-
 def open_turntable(args, cfg, enable: bool = True):
-    from rishw.drivers.turntable.ascii_positioner import AsciiPositioner
-    from rishw.drivers.turntable.cia402 import Cia402Turntable
-
-    s = _settings(cfg)
-    common = {k: s[k] for k in ("min_deg", "max_deg", "max_speed_deg_s", "standstill_deg_s") if k in s}
-    serial_port = args.serial or (s.get("port") if s.get("kind") == "serial" else None)
-    can_channel = args.can or (s.get("channel") if s.get("kind", "can") == "can" else None)
-    try:
-        if serial_port and not args.can:
-            extra = {k: s[k] for k in ("speed_presets",) if k in s}
-            return AsciiPositioner(serial_port, args.baud or s.get("baud", 9600), **extra, **common)
-        if can_channel:
-            extra = {k: s[k] for k in ("sync_period_s", "heartbeat_ms", "consumer_ms", "drive_heartbeat_ms",
-                                       "drive_timeout_ms", "sample_time_index", "gear_ratio") if k in s}
-            return Cia402Turntable(can_channel, args.interface or s.get("interface", "slcan"),
-                                   _given(args.bitrate, s.get("bitrate", 500_000)),
-                                   _given(args.node_id, s.get("node_id", 1)),
-                                   _given(args.counts_per_deg, s.get("counts_per_deg", 10_000)),
-                                   enable=enable, reset_fault=args.reset_fault, **extra, **common)
-    except TurntableError as exc:
-        raise ConfigError(f"turntable settings: {exc}") from None
-    raise ConfigError("no turntable: give --can CHANNEL or --serial PORT, or [turntable] in the config")
-
-
-def _given(flag, default):
-    """A flag's value when given (0 included: it is then an error, not 'the default')."""
-    return default if flag is None else flag
+    section = checked(cfg.section("turntable"), {k: cfg.sources[("turntable", k)] for k in cfg.section("turntable")})
+    return make_turntable(section, serial=args.serial, can=args.can, enable=enable, reset_fault=args.reset_fault,
+                          interface=args.interface, bitrate=args.bitrate, node_id=args.node_id,
+                          counts_per_deg=args.counts_per_deg, baud=args.baud)
 
 
 def _show(tt, until, jog: bool = False) -> None:

@@ -40,6 +40,7 @@ class Acquisition:
     period_s: float
     rate_per_s: float  # sustained, over the whole acquisition
     timestamp_uncertainty_s: float  # half the spread of the query round trips
+    lost: int = 0  # readings a burst should have held and did not
 
 
 class PowerMeter:
@@ -205,8 +206,9 @@ class PowerMeter:
         """One reading (an immediate trigger), in dBm."""
         return float(self._values("READ?")[0])
 
-    def acquire(self, duration_s: float, burst: int = 200) -> Acquisition:
-        """Buffered readings for duration_s, the meter never idle between bursts."""
+    def acquire(self, duration_s: float, burst: int = 200, on_burst=None, stop=None) -> Acquisition:
+        """Buffered readings for duration_s (or until the threading.Event `stop` is set), the meter
+        never idle between bursts; on_burst(dbm values) after each burst, for a live display."""
         self.configure_burst(burst)
         if not self.one_way_s:
             self.measure_link()
@@ -218,8 +220,10 @@ class PowerMeter:
         bound = time.monotonic_ns() + ow_ns + span_ns  # the first burst: INIT's arrival plus its span
         end = time.monotonic_ns() + int(duration_s * 1e9)
         while True:
-            last = time.monotonic_ns() + span_ns >= end
+            last = time.monotonic_ns() + span_ns >= end or (stop is not None and stop.is_set())
             values.append(self._values("FETC?" if last else "FETC?;:INIT"))
+            if on_burst is not None:
+                on_burst(values[-1])
             arrived = time.monotonic_ns() - ow_ns
             # The answer leaves when the burst is complete (its arrival bounds the end from above),
             # and the next burst was armed before that answer left (so its end is bounded by this
@@ -237,7 +241,8 @@ class PowerMeter:
         times = [e - ((len(v) - 1 - np.arange(len(v))) + 0.5) * period * 1e9 for e, v in zip(ends, values)]
         t = np.concatenate(times).astype(np.int64)
         rate = len(t) / ((t[-1] - t[0]) / 1e9 + period)
-        return Acquisition(t, np.concatenate(values), period, rate, self.rtt_spread_s / 2)
+        lost = sum(max(0, burst - len(v)) for v in values)
+        return Acquisition(t, np.concatenate(values), period, rate, self.rtt_spread_s / 2, lost)
 
     def configure_burst(self, burst: int) -> None:
         if self.count != burst:

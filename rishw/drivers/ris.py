@@ -104,6 +104,7 @@ class RisController:
         self.info: RisInfo | None = None
         self.table: np.ndarray | None = None  # what the surface shows, as far as the host knows
         self.events: deque[fp.Latched] = deque(maxlen=4096)  # LATCHED notifications, oldest first
+        self._timed: dict[int, dict | None] = {}  # seq -> rows of a pending SCHEDULE (None: a LATCH_AT)
         self._decoder = fp.StreamDecoder()
         self._inbox: list[fp.Message] = []
         self.rx_ns = 0  # CLOCK_MONOTONIC of the last read from the port
@@ -253,7 +254,11 @@ class RisController:
             data += self.port.read(self.port.in_waiting)
         self.rx_ns = time.monotonic_ns()
         for msg in self._decoder.feed(data):
-            (self.events if isinstance(msg, fp.Latched) else self._inbox).append(msg)
+            if isinstance(msg, fp.Latched):
+                self._follow(msg)
+                self.events.append(msg)
+            else:
+                self._inbox.append(msg)
 
     def poll_events(self, wait_s: float = 0.0) -> list[fp.Latched]:
         """Read what has arrived (waiting up to wait_s for something) and return the LATCHED events."""
@@ -367,15 +372,38 @@ class RisController:
 
     # ------------------------------------------------------------------ timed latches
     def latch_at(self, t_us: int) -> fp.Ack:
-        return self.request(fp.LatchAt(t_us=int(t_us)))
+        """Latch the staging area when the device clock reaches t_us. What the surface then shows
+        is known only from a read: `table` is forgotten when LATCHED reports it."""
+        ack = self.request(fp.LatchAt(t_us=int(t_us)))
+        self._timed[ack.seq] = None
+        return ack
 
     def schedule(self, t_us: int, rows: dict[int, np.ndarray]) -> fp.Ack:
-        """Queue rows to be latched when the device clock reaches t_us (LATCHED reports it)."""
-        entries = tuple((int(m), fp.pack_row(np.asarray(s), self.info.bits)) for m, s in sorted(rows.items()))
-        return self.request(fp.Schedule(t_us=int(t_us), rows=entries))
+        """Queue rows to be latched when the device clock reaches t_us; the LATCHED report (with
+        the ack's seq) applies them to `table`, so `table` says what the surface shows."""
+        rows = {int(m): np.asarray(s, dtype=np.uint8).copy() for m, s in rows.items()}
+        entries = tuple((m, fp.pack_row(s, self.info.bits)) for m, s in sorted(rows.items()))
+        ack = self.request(fp.Schedule(t_us=int(t_us), rows=entries))
+        self._timed[ack.seq] = rows
+        return ack
 
     def cancel_schedule(self) -> fp.Ack:
-        return self.request(fp.CancelSchedule())
+        ack = self.request(fp.CancelSchedule())
+        self._timed.clear()  # what latched before the cancel was reported before its ack
+        return ack
+
+    def _follow(self, event: fp.Latched) -> None:
+        """What a timed latch did to the surface, from its LATCHED report."""
+        if event.seq not in self._timed:
+            return
+        rows = self._timed.pop(event.seq)
+        if rows is None or self.table is None:
+            self.table = None  # a LATCH_AT of the staging area: read it to know
+            return
+        table = self.table.copy()
+        for m, states in rows.items():
+            table[m] = states
+        self.table = table
 
     def sync_clock(self, samples: int = 16) -> ClockFit:
         """Add `samples` TIME round trips to the clock history (its last CLOCK_WINDOW_S) and fit it.

@@ -193,6 +193,10 @@ class Chamber:
                         "moving": axis.moving(), "mode": axis.mode, "fault": axis.fault,
                         "terminal_az_deg": self.world.terminal_az_deg, "host_ns": time.monotonic_ns()}
 
+        def angles(times_ns: list) -> dict:
+            """The true turntable angle at each host instant of the recent past (its 1 kHz history)."""
+            return {"angles_deg": self.world.angles_at(times_ns)}
+
         def can_faults(drop_to_bus: int = 0, drop_to_host: int = 0, corrupt_from_host: int = 0,
                        silence_s: float = 0.0) -> dict:
             for adapter in self.can_adapters:
@@ -263,7 +267,8 @@ class Chamber:
         return {"state": state, "latches": latches, "clock": clock, "corrupt": corrupt, "drop_replies": drop_replies,
                 "drop_acks": drop_replies, "busy": busy, "delay": delay, "unplug": unplug, "plug": plug, "reset": reset,
                 "turntable": turntable, "turntable_fault": turntable_fault, "can_faults": can_faults, "drive": drive,
-                "can_unplug": can_unplug, "positioner_fault": positioner_fault, "drive_objects": drive_objects, "drive_samples": drive_samples,
+                "can_unplug": can_unplug, "positioner_fault": positioner_fault, "drive_objects": drive_objects,
+                "drive_samples": drive_samples, "angles": angles,
                 "powermeter": powermeter, "powermeter_disconnect": powermeter_disconnect,
                 "powermeter_trigger": powermeter_trigger,
                 "ping": lambda: {}}

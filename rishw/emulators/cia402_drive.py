@@ -102,7 +102,9 @@ class Cia402Drive:
                 self.node.nmt.state = "PRE-OPERATIONAL"
 
     def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        now = time.monotonic_ns()
+        # heard when it arrived (the adapter's CLOCK_MONOTONIC stamp), as a drive's CAN controller
+        # hears it, not when this emulator's thread got round to it
+        now = min(int(timestamp * 1e9), time.monotonic_ns())
         if self.heartbeat_seen_ns is not None:
             self.heartbeat_max_gap_ns = max(self.heartbeat_max_gap_ns, now - self.heartbeat_seen_ns)
         self.heartbeat_seen_ns = now
@@ -228,13 +230,15 @@ class Cia402Drive:
             return sw
 
     # ------------------------------------------------------------------ dictionary hooks
-    def _measure(self, step: bool = False) -> tuple[int, int, int]:
-        """(true host ns, position counts, velocity counts/s) of one sampling of the encoder."""
+    def _measure(self, step: bool = False, at_ns: int | None = None) -> tuple[int, int, int]:
+        """(true host ns, position counts, velocity counts/s) of one sampling of the encoder, now
+        or at at_ns (a SYNC's arrival: a drive latches its encoder in hardware when SYNC comes)."""
         with self.axis.lock:
             if step:
                 self.axis.step()
-            now = time.monotonic_ns()
-            position = round(self.axis.encoder_deg() * self.counts_per_deg)
+            now = time.monotonic_ns() if at_ns is None else min(at_ns, time.monotonic_ns())
+            reading = self.axis.encoder_deg() if at_ns is None else self.axis.encoder_deg_at(now)
+            position = round(reading * self.counts_per_deg)
             velocity = round(self.axis.velocity * self.counts_per_deg)
             if not self.axis.moving():  # a servo holding position jitters by a count
                 jitter = self._rng.choice((-1, 0, 1))
@@ -309,7 +313,7 @@ class Cia402Drive:
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if self.node.nmt.state != "OPERATIONAL":
             return
-        measured = self._measure(step=True)
+        measured = self._measure(step=True, at_ns=int(timestamp * 1e9))  # the adapter's CLOCK_MONOTONIC stamp
         now = measured[0]
         values = self._values(measured)
         self.sample_us = self._now_us(now)

@@ -70,6 +70,14 @@ class Axis:
         with self.lock:
             return math.floor(self.position * c + 0.5) / c + self.offset
 
+    def encoder_deg_at(self, host_ns: int) -> float:
+        """The reading at host_ns, a moment ago (a drive samples on SYNC's arrival, before the
+        emulator gets to it): the position then, from the last step's position and velocity."""
+        c = self.limits.counts_per_deg
+        with self.lock:
+            back_s = max(0.0, (self._t - host_ns) / 1e9)
+            return math.floor((self.position - self.velocity * back_s) * c + 0.5) / c + self.offset
+
     def moving(self) -> bool:
         with self.lock:
             return abs(self.velocity_cmd) > 1e-9 or (self.mode == "position" and abs(self.target - self.position) > 1e-9

@@ -90,6 +90,7 @@ class RisFrontend(SelectLoop):
                         self._receive(p, fd, woke)
             self._run_due()
             self._run_commands()  # a backdoor request happens now, after everything due before it
+            self.device.world.announce_switch(self.device.next_due_ns())
 
     def _run_commands(self) -> None:
         while True:

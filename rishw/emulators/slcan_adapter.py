@@ -16,6 +16,8 @@ import time
 
 import can
 
+from rishw.priority import raise_thread_priority
+
 from rishw.emulators.loop import SelectLoop
 OK, BELL = b"\r", b"\x07"
 BITRATES = {"0": 10_000, "1": 20_000, "2": 50_000, "3": 100_000, "4": 125_000, "5": 250_000, "6": 500_000,
@@ -31,7 +33,10 @@ class SlcanAdapter(SelectLoop):
         self.bitrate: int | None = None
         self.is_open = False
         self.timestamps = False
-        self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        self._rx_ns = time.monotonic_ns()  # when the latest bytes from the host were read
+        # frames keep the stamp of their arrival on the serial side (CLOCK_MONOTONIC seconds): the
+        # emulated drive samples at a SYNC's arrival, however late its thread gets to it
+        self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False, preserve_timestamps=True)
         self._line = bytearray()
         self._write_lock = threading.Lock()
         self._rng = random.Random(seed)
@@ -56,11 +61,15 @@ class SlcanAdapter(SelectLoop):
             self.port.write(data)
 
     def _serial_loop(self) -> None:
+        # a CAN controller stamps a frame as it arrives: this thread must not wait behind the
+        # emulator's busy ones (it only blocks in select and never spins)
+        raise_thread_priority(fifo=10, why="emulated CAN adapter")
         while self.running:
             readable = self.wait(self.port.fds(), 0.5)
             for fd in self.port.fds():
                 if fd in readable:
                     data = self.port.read(fd)
+                    self._rx_ns = time.monotonic_ns()
                     if data is None:  # the host closed its connection: the adapter closes the channel
                         self.is_open = False
                         self._line.clear()
@@ -107,6 +116,8 @@ class SlcanAdapter(SelectLoop):
             return OK
         if kind in "tTrR":
             msg = self._parse(cmd)
+            if msg is not None:
+                msg.timestamp = self._rx_ns / 1e9
             if msg is None or not self.is_open:
                 return BELL
             if self.bitrate == self.required_bitrate:
@@ -137,6 +148,7 @@ class SlcanAdapter(SelectLoop):
 
     # ------------------------------------------------------------------ bus side
     def _bus_loop(self) -> None:
+        raise_thread_priority(fifo=10, why="emulated CAN adapter")  # frames to the host leave as sent
         while self.running:
             msg = self.bus.recv(timeout=0.1)
             if msg is None or not self.is_open or self.bitrate != self.required_bitrate:

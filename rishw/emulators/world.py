@@ -36,6 +36,11 @@ class World:
         self.terminal_el_deg = 0.0
         self._angles: deque = deque(maxlen=20_000)  # (host_ns, axis position): 20 s at 1 kHz
         self.observed_ns = 0  # the latest instant a measurement has taken the surface at
+        # the RIS controller's next timed latch (host ns), announced by its front-end: a measurement
+        # of the instants after it waits for it to run (a real timer never misses its instant;
+        # this emulator's thread can be late, and must not have its latch pushed by a reading)
+        self._switch_due_ns: int | None = None
+        self._switches = threading.Condition()
 
     def step_axis(self, host_ns: int | None = None) -> None:
         """Advance the turntable and remember where it was, for measurements of the recent past."""
@@ -44,10 +49,21 @@ class World:
         with self.axis.lock:
             self._angles.append((host_ns, self.axis.position))
 
+    def announce_switch(self, host_ns: int | None) -> None:
+        with self._switches:
+            self._switch_due_ns = host_ns
+            self._switches.notify_all()
+
+    def _wait_for_switches(self, until_ns: int, timeout_s: float = 0.05) -> None:
+        with self._switches:
+            self._switches.wait_for(lambda: self._switch_due_ns is None or self._switch_due_ns > until_ns, timeout_s)
+
     def levels_db(self, times_ns) -> np.ndarray:
         """Level toward the terminal at each instant (transients included), relative to the
         broadside peak: steady instants in one vectorised field per table, the rest one by one."""
         times_ns = np.asarray(times_ns, dtype=np.int64)
+        if len(times_ns):
+            self._wait_for_switches(int(times_ns.max()))
         with self.axis.lock:
             history = self._history(int(times_ns.min())) if len(self._angles) >= 2 and len(times_ns) else None
             now_position = self.axis.position
@@ -77,6 +93,15 @@ class World:
             if row[0] <= since_ns:
                 break
         return np.array(rows[::-1], dtype=float)
+
+    def angles_at(self, times_ns) -> list[float | None]:
+        """The true angle at each instant within the kept history (None outside it)."""
+        with self.axis.lock:
+            history = np.array(self._angles, dtype=float)
+        t = np.asarray(times_ns, dtype=float)
+        inside = (t >= history[0, 0]) & (t <= history[-1, 0])
+        values = np.interp(t, history[:, 0], history[:, 1])
+        return [float(v) if ok else None for v, ok in zip(values, inside)]
 
     @property
     def terminal_az_deg(self) -> float:

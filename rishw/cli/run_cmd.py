@@ -1,0 +1,168 @@
+"""`rishw run SESSION` (a measured run) and `rishw runs list|show|plot` (what runs left)."""
+
+from __future__ import annotations
+
+import sys
+import threading
+from pathlib import Path
+
+from rishw.cli.common import add_surface_flags, load_config, output_dir, print_json
+from rishw.errors import ConfigError, RishwError
+from rishw.interrupts import Interrupted, signals_raise
+from rishw.priority import raise_thread_priority
+
+
+def register(sub) -> None:
+    p = sub.add_parser("run", help="a measured run: the turntable turns, the plan steps, the level is logged")
+    p.add_argument("session", nargs="?", metavar="SESSION", help="a session TOML file or a preset name (--list)")
+    p.add_argument("--list", action="store_true", help="list the presets shipped in the package")
+    p.add_argument("--emulated", action="store_true", help="start the emulated chamber and run against it")
+    p.add_argument("--out", default="runs", metavar="DIR", help="runs folder (default ./runs)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_surface_flags(p)
+    p.set_defaults(func=cmd_run)
+    p = sub.add_parser("runs", help="list, show or plot run directories")
+    actions = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    a = actions.add_parser("list", help="the runs under a folder")
+    a.add_argument("root", nargs="?", default="runs", metavar="DIR")
+    a.add_argument("--json", action="store_true")
+    a = actions.add_parser("show", help="a run's summary (an unfinished run says so)")
+    a.add_argument("path", metavar="DIR")
+    a.add_argument("--json", action="store_true")
+    a = actions.add_parser("plot", help="write a run's level figure again")
+    a.add_argument("path", metavar="DIR")
+    a.add_argument("--out", metavar="FILE", help="default DIR/level.png")
+    p.set_defaults(func=cmd_runs)
+
+
+def cmd_run(args) -> int:
+    from rishw import session
+
+    if args.list:
+        for name, path in sorted(session.presets().items()):
+            spec = session.load(name)
+            print(f"{name:20s} {spec.plan:12s} {spec.from_deg:g} -> {spec.to_deg:g} deg at {spec.speed_deg_s:g} "
+                  f"deg/s, sync {spec.sync}, timing {spec.timing}")
+        return 0
+    if not args.session:
+        raise ConfigError("give a SESSION (a TOML file or a preset name; rishw run --list shows the presets)")
+    spec = session.load(args.session)
+    cfg = load_config(args)
+    root = output_dir(args.out)
+    raise_thread_priority(why="rishw run")  # before the drivers' threads, which inherit it
+    emulator_args = ("--config", args.config) if args.config else ()
+    with signals_raise():
+        try:
+            with session.chamber(cfg, args.emulated, emulator_args) as (inst, sections, _):
+                with Progress(spec) as progress:
+                    result = session.run(spec, cfg, inst, root, sections, progress.update)
+        except Interrupted as exc:
+            print(f"rishw run: {exc.signal_name}: run aborted, turntable stopped", file=sys.stderr)
+            return exc.exit_code
+    if args.json:
+        print_json({"path": str(result.path)} | {k: v for k, v in result.summary.items() if k != "steps_detail"})
+    else:
+        print(summary_text(result.summary))
+        print(f"run in {result.path.resolve()}")
+    return 0
+
+
+def summary_text(s: dict) -> str:
+    def pct(d, unit, scale=1.0):
+        return "n/a" if not d else f"p50 {d['p50'] * scale:.3g} p99 {d['p99'] * scale:.3g} max {d['max'] * scale:.3g} {unit}"
+    lines = [f"{s['plan']} ({s['sync']} sync, {s['timing']} timing): {s['steps_latched']} of {s['steps']} steps "
+             f"switched, {s['late_steps']} late; ended: {s['ended']}",
+             f"  latch error {pct(s['latch_error_us'], 'us')}; angle error {pct(s['angle_error_deg'], 'mdeg', 1e3)}",
+             f"  {s['samples']} samples at {s['sample_rate_hz'] or 0:.0f}/s, {s['lost_samples']} lost; worst "
+             f"{_f(s['worst_level_dbm'])} dBm ({_f(s['worst_level_db'])} dB); {s['collapse_events']} collapse event(s); "
+             f"median |measured - simulated| {_f(s['median_abs_error_db'])} dB"]
+    return "\n".join(lines)
+
+
+def _f(x) -> str:
+    return "n/a" if x is None else f"{x:.2f}"
+
+
+class Progress:
+    """A live line (angle, step, level) on a terminal, drawn by rich; plain lines once a second
+    otherwise. Updated from the drivers' threads, drawn from its own (never blocks them)."""
+
+    def __init__(self, spec) -> None:
+        self.spec = spec
+        self.state = {"phase": "connecting", "angle_deg": None, "step": -1, "level_dbm": None}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._draw, name="run-progress", daemon=True)
+
+    def update(self, **values) -> None:
+        self.state.update(values)
+
+    def text(self) -> str:
+        s = self.state
+        angle = "--" if s["angle_deg"] is None else f"{s['angle_deg']:8.3f} deg"
+        level = "--" if s["level_dbm"] is None else f"{s['level_dbm']:7.2f} dBm"
+        return f"{self.spec.name}: {s['phase']:<28s} {angle}  step {s['step'] + 1:3d}  {level}"
+
+    def _draw(self) -> None:
+        if sys.stderr.isatty():
+            from rich.live import Live
+            from rich.text import Text
+
+            with Live(Text(self.text()), refresh_per_second=10, transient=False) as live:
+                while not self._stop.wait(0.1):
+                    live.update(Text(self.text()))
+                live.update(Text(self.text()))
+        else:
+            while not self._stop.wait(1.0):
+                print(self.text(), file=sys.stderr, flush=True)
+
+    def __enter__(self) -> "Progress":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+
+
+def cmd_runs(args) -> int:
+    from rishw import store
+    from rishw.session import analysis
+
+    if args.action == "list":
+        runs = store.list_runs(Path(args.root))
+        if args.json:
+            print_json(runs)
+        for r in [] if args.json else runs:
+            s = r["summary"]
+            print(f"{r['path']}  " + (f"{s['plan']:12s} {s['collapse_events']} collapse(s), ended {s['ended']}"
+                                       if s else "UNFINISHED"))
+        return 0
+    run = store.read_run(Path(args.path))
+    if args.action == "show":
+        streams = {k: len(v) for k, v in run["streams"].items()}
+        if args.json:
+            print_json({"path": run["path"], "finished": run["finished"], "records": streams,
+                        "summary": run["summary"]})
+        elif run["finished"]:
+            print(summary_text(run["summary"]))
+        else:
+            ended = [e for e in run["streams"]["events"] if e.get("event") == "run ended"]
+            print(f"{run['path']}: UNFINISHED (no summary.json: the run was killed or is still going); "
+                  f"readable: " + ", ".join(f"{n} {k}" for k, n in streams.items())
+                  + (f"; ended: {ended[-1].get('ended')}" if ended else ""))
+        return 0
+    samples = run["streams"]["samples"]
+    if not samples:
+        raise RishwError(f"{args.path}: no samples to plot")
+    import numpy as np
+
+    offset = np.array([s["dbm"] - (s["sim_dbm"] if s["sim_dbm"] is not None else np.nan) for s in samples])
+    data = {"t_ns": np.array([s["t_ns"] for s in samples]), "angle_deg": np.array([s["angle_deg"] or np.nan for s in samples]),
+            "level_db": np.array([s["dbm"] for s in samples]), "sim_db": np.array([s["dbm"] for s in samples]) - offset}
+    out = Path(args.out) if args.out else Path(args.path) / "level.png"
+    analysis.figure(out, data, run["summary"]["steps_detail"] if run["summary"] else run["streams"]["steps"],
+                    f"{Path(args.path).name} (levels in dBm)")
+    print(f"wrote {out}")
+    return 0
+
+

@@ -1,0 +1,104 @@
+"""Device timing: the switch instants go to the controller's queue of timed latches ahead of
+time, in its own clock, so host jitter never reaches the switch (Klipper's way: book the event
+in device ticks, learn what happened from the device's report).
+
+Each step's instant is predicted from the turntable's position stream (sync = "angle": the
+crossing of theta_k; sync = "time": t0 + t_k, t0 the crossing of the start angle) and booked
+when it comes within HORIZON_S. A booked step whose prediction then moves by more than
+RESCHEDULE_US is booked again (CANCEL_SCHEDULE clears the queue, so every pending step is
+booked again) unless one is due too soon to touch. A step predicted in the past is still
+booked, as soon as possible, and counted late. LATCHED reports say when each latch ran.
+"""
+
+from __future__ import annotations
+
+import time
+
+import structlog
+
+from rishw.drivers.ris import RisError
+from rishw.drivers.turntable.base import TurntableError
+from rishw.session.angle_fit import AngleFit
+
+log = structlog.get_logger("rishw.session")
+
+HORIZON_S = 0.3  # book a step this long before its instant: fresh predictions, a short queue
+MIN_LEAD_S = 0.01  # the soonest a booking can be for (the frame's way to the device)
+RESCHEDULE_US = 300.0  # a prediction that moved more than this rebooks what is pending
+LOOP_S = 0.002
+
+
+class DeviceTimedSteps:
+    def __init__(self, run, fit: AngleFit) -> None:
+        self.run = run
+        self.ris = run.inst.ris
+        self.lock = run.inst.keeper.port_lock
+        self.fit = fit
+        self.steps = run.steps
+        self.by_seq: dict[int, object] = {}
+
+    def predict(self, line, step) -> int:
+        if self.run.spec.sync == "angle":
+            return line.time_at(step.angle_deg)
+        return line.time_at(self.run.spec.from_deg) + int(step.plan_t_s * 1e9)
+
+    def execute(self, deadline_s: float) -> None:
+        """Until every step has latched; an error if one has not by deadline_s (monotonic)."""
+        queue_room = max(1, self.ris.info.queue_depth - 1)
+        while any(s.latched_us is None for s in self.steps):
+            now = time.monotonic_ns()
+            if time.monotonic() > deadline_s:
+                missing = [s.index for s in self.steps if s.latched_us is None]
+                raise RisError(f"steps {missing} never latched (no LATCHED report); check the RIS link")
+            self.run.turntable.latest()  # the link and a fresh sample, or an error
+            line = self.fit.line()
+            if line is not None:
+                for step in self.steps:
+                    if step.latched_us is None:
+                        step.planned_ns = self.predict(line, step)
+                self._book(now, queue_room)
+            self._collect()
+            time.sleep(LOOP_S)
+
+    def _book(self, now: int, queue_room: int) -> None:
+        fit = self.ris.clock
+        pending = [s for s in self.steps if s.seq is not None and s.latched_us is None]
+        moved = [s for s in pending if abs(s.planned_ns - s.scheduled_ns) > RESCHEDULE_US * 1e3]
+        soonest = min((s.scheduled_ns for s in pending), default=None)
+        if moved and soonest is not None and soonest - now > 2 * MIN_LEAD_S * 1e9:
+            with self.lock:
+                self.ris.cancel_schedule()
+                self._collect_locked()  # a latch reported just before the cancel stays latched
+            for s in pending:
+                if s.latched_us is None:
+                    s.seq, s.reschedules = None, s.reschedules + 1
+            log.info("steps rebooked: the predicted instants moved", steps=[s.index for s in pending],
+                     by_us=round(max(abs(s.planned_ns - s.scheduled_ns) for s in moved) / 1e3, 1))
+        booked = sum(1 for s in self.steps if s.seq is not None and s.latched_us is None)
+        for step in self.steps:
+            if step.seq is not None or step.latched_us is not None:
+                continue
+            if booked >= queue_room or step.planned_ns - now > HORIZON_S * 1e9:
+                break  # in order: a later step never goes before an earlier one
+            at_ns = max(step.planned_ns, time.monotonic_ns() + int(MIN_LEAD_S * 1e9))
+            step.late = step.late or at_ns > step.planned_ns
+            t_us = int(round(fit.device_us(at_ns)))
+            with self.lock:
+                seq = self.ris.schedule(t_us, step.rows).seq
+            step.seq, step.scheduled_ns, step.scheduled_us = seq, at_ns, t_us
+            self.by_seq[seq] = step
+            booked += 1
+
+    def _collect(self) -> None:
+        with self.lock:
+            self._collect_locked()
+
+    def _collect_locked(self) -> None:
+        for event in self.ris.poll_events(0.0):
+            step = self.by_seq.get(event.seq)
+            if step is None or step.latched_us is not None:
+                continue
+            step.latched_us = event.t_us
+            step.latched_ns = self.ris.clock.host_ns(event.t_us)
+            step.crc_ok = event.crc == step.crc
+            self.run.on_latched(step)

@@ -1,0 +1,311 @@
+"""One measured run, end to end: prepare, kick off, complete, and stop on every exit path.
+
+prepare: the plan against the chamber (soft limits, table shape, the controller's timed latch
+queue), the clock fit long enough, the start table written and verified, the turntable at the
+pre-roll angle. kickoff: the power meter acquiring, the turntable turning. complete: every
+step switched at its instant (device timing: rishw.session.device_timing), the rotation past
+the end, the turntable stopped, the final table verified. Whatever ends the run (done, a fault,
+an abort, a signal, an exception), `finally` stops the turntable, cancels pending timed
+latches, writes what was recorded and the summary, and the event log says why it ended.
+"""
+
+from __future__ import annotations
+
+import platform
+import threading
+import time
+from dataclasses import dataclass
+from importlib.metadata import version
+from pathlib import Path
+
+import numpy as np
+import structlog
+
+import firmware_protocol as fp
+from rishw import logs
+from rishw.drivers.powermeter import PowerMeterError
+from rishw.errors import ConfigError, RishwError
+from rishw.interrupts import Interrupted
+from rishw.session import analysis
+from rishw.session.angle_fit import AngleFit
+from rishw.session.device_timing import DeviceTimedSteps
+from rishw.session.instruments import Instruments
+from rishw.session.spec import SessionSpec
+from rishw.session.steps import StepRecord, step_records
+from rishw.store import RunWriter, read_stream, write_hdf5
+
+log = structlog.get_logger("rishw.session")
+
+MOVE_TIMEOUT_S = 120.0
+BURST = 100  # readings per FETC?: 50 ms at a 0.5 ms aperture
+
+
+@dataclass
+class RunResult:
+    path: Path
+    summary: dict
+
+
+class Run:
+    def __init__(self, spec: SessionSpec, cfg, inst: Instruments, runs_root: Path, chamber: dict | None = None,
+                 progress=None) -> None:
+        self.spec, self.cfg, self.inst = spec, cfg, inst
+        self.turntable = inst.turntable
+        self.runs_root = Path(runs_root)
+        self.chamber = chamber or {}
+        self.progress = progress or (lambda **_: None)
+        self.steps: list[StepRecord] = []
+        self.level_dbm: float | None = None
+        self.active_step = -1
+        self._acq_stop = threading.Event()
+        self._acq = None
+        self._acq_error: Exception | None = None
+
+    # ------------------------------------------------------------------ the whole run
+    def execute(self) -> RunResult:
+        self.plan = self._check()
+        writer = self.writer = RunWriter(self.runs_root, self.spec.name)
+        sink = lambda event: writer.append("events", event)  # noqa: E731
+        logs.ensure_sinks_fed()
+        logs.add_sink(sink)
+        fit = AngleFit(self.spec.speed_deg_s)
+        listener = self._position_listener(fit)
+        ended, moved = "done", False
+        try:
+            self._write_metadata()
+            log.info("run started", run=str(writer.path), plan=self.spec.plan, sync=self.spec.sync,
+                     timing=self.spec.timing, steps=len(self.steps))
+            self._prepare()
+            self.turntable.add_listener(listener)
+            moved = True
+            self._kickoff()
+            self._complete(fit)
+        except Interrupted as exc:
+            ended = exc.signal_name
+            raise
+        except KeyboardInterrupt:
+            ended = "aborted"
+            raise
+        except RishwError as exc:
+            ended = f"fault: {exc}"
+            raise
+        except Exception as exc:  # an exception anywhere still ends the run cleanly
+            ended = f"fault: {type(exc).__name__}: {exc}"
+            raise
+        finally:
+            self.result = self._finish(ended, moved, listener, sink)
+        return self.result
+
+    def _check(self):
+        spec, tt, info = self.spec, self.turntable, self.inst.ris.info
+        start, end = spec.from_deg - spec.preroll_deg, spec.to_deg + spec.postroll_deg
+        for what, angle in (("from_deg - preroll_deg", start), ("to_deg + postroll_deg", end)):
+            if not tt.min_deg <= angle <= tt.max_deg:
+                raise ConfigError(f"session {what} = {angle:g} deg is outside the turntable's soft limits "
+                                  f"{tt.min_deg:g} .. {tt.max_deg:g} deg; nothing moved")
+        if spec.speed_deg_s > tt.max_speed_deg_s:
+            raise ConfigError(f"session speed_deg_s = {spec.speed_deg_s:g} is above the turntable's "
+                              f"max_speed_deg_s = {tt.max_speed_deg_s:g}; nothing moved")
+        plan = spec.build_plan(self.cfg.surface)
+        if plan.shape != (info.rows, info.cols) or plan.bits != info.bits:
+            raise ConfigError(f"session plan {spec.plan!r} is for a {plan.shape[0]} x {plan.shape[1]}, "
+                              f"{plan.bits}-bit surface; the controller drives {info.rows} x {info.cols}, "
+                              f"{info.bits} bit(s): give the chamber's [surface] in --config; nothing moved")
+        if spec.timing == "device" and not info.capabilities & fp.CAP_SCHEDULE:
+            raise ConfigError("session timing = \"device\": this RIS controller has no timed latch queue "
+                              "(INFO capabilities); use timing = \"host\"; nothing moved")
+        if spec.timing == "host":
+            raise ConfigError("session timing = \"host\" is not built yet (docs/session.md); use timing = "
+                              "\"device\"; nothing moved")
+        self.steps = step_records(plan, self.inst.ris.crc_of)
+        return plan
+
+    # ------------------------------------------------------------------ phases
+    def _prepare(self) -> None:
+        spec, inst = self.spec, self.inst
+        if spec.timing == "device":
+            inst.keeper.wait_ready(spec.clock_history_s, spec.clock_history_s + 30.0,
+                                   on_wait=lambda s: self.progress(phase=f"clock fit: {s:.0f} of "
+                                                                         f"{spec.clock_history_s:g} s of history"))
+        with inst.keeper.port_lock:
+            inst.ris.write_table(self.plan.start_table)
+        log.info("start table written and verified", crc=f"0x{inst.ris.crc_of(self.plan.start_table):04x}")
+        self.progress(phase="to the pre-roll angle")
+        self.turntable.move_to(spec.from_deg - spec.preroll_deg, self.turntable.max_speed_deg_s)
+        self.turntable.wait_until_stopped(MOVE_TIMEOUT_S)
+        pm = inst.powermeter
+        pm.configure(self.cfg.surface.geometry.freq_hz, "FAST", aperture_s=spec.aperture_s)
+        pm.measure_link()
+
+    def _kickoff(self) -> None:
+        self._acq = threading.Thread(target=self._acquire, name="run-acquire", daemon=True)
+        self._acq.start()
+        time.sleep(0.05)  # the meter armed before the table turns: the run's first level is at rest
+        self.turntable.run(self.spec.speed_deg_s)
+        log.info("rotation started", speed_deg_s=self.spec.speed_deg_s)
+        self.progress(phase="measuring")
+
+    def _complete(self, fit: AngleFit) -> None:
+        spec = self.spec
+        span_s = (spec.preroll_deg + spec.to_deg - spec.from_deg) / spec.speed_deg_s
+        DeviceTimedSteps(self, fit).execute(time.monotonic() + span_s + 5.0)
+        end = spec.to_deg + spec.postroll_deg
+        self.turntable.wait_for(lambda s: s.angle_deg >= end, spec.postroll_deg / spec.speed_deg_s + 5.0)
+        self.turntable.stop()
+        self.turntable.wait_until_stopped(MOVE_TIMEOUT_S)
+        log.info("rotation stopped", angle_deg=round(self.turntable.latest().angle_deg, 4))
+        self._stop_acquisition()
+        if self._acq_error is not None:
+            raise self._acq_error
+        with self.inst.keeper.port_lock:
+            crc = self.inst.ris.table_crc()
+        wanted = self.inst.ris.crc_of(self.plan.final_table())
+        if crc != wanted:
+            raise RishwError(f"the surface does not hold the plan's final table (CRC 0x{crc:04x}, wanted "
+                             f"0x{wanted:04x}); check the RIS controller")
+        log.info("final table verified", crc=f"0x{crc:04x}")
+
+    # ------------------------------------------------------------------ streams
+    def _position_listener(self, fit: AngleFit):
+        def on_position(sample) -> None:
+            fit.add(sample)
+            self.writer.append("position", {"t_ns": sample.t_ns, "angle_deg": sample.angle_deg,
+                                            "velocity_deg_s": sample.velocity_deg_s})
+            self.progress(angle_deg=sample.angle_deg)
+        return on_position
+
+    def on_latched(self, step: StepRecord) -> None:
+        self.active_step = step.index
+        self.writer.append("steps", step.to_json())
+        self.progress(step=step.index)
+
+    def _acquire(self) -> None:
+        spec = self.spec
+        longest = (spec.preroll_deg + spec.to_deg - spec.from_deg + spec.postroll_deg) / spec.speed_deg_s + 10.0
+
+        def on_burst(values) -> None:
+            if len(values):
+                self.level_dbm = float(values[-1])
+                self.progress(level_dbm=self.level_dbm)
+        try:
+            self._acq_result = self.inst.powermeter.acquire(longest, BURST, on_burst, self._acq_stop)
+        except Exception as exc:  # noqa: BLE001 - reported by the run's thread
+            self._acq_error = exc if isinstance(exc, RishwError) else PowerMeterError(f"acquisition failed: {exc}")
+            log.error("acquisition failed", error=str(exc))
+
+    def _stop_acquisition(self) -> None:
+        if self._acq is None:
+            return
+        self._acq_stop.set()
+        self._acq.join(timeout=5.0)
+        if self._acq.is_alive():
+            self._acq_error = self._acq_error or PowerMeterError("the power meter did not end its acquisition "
+                                                                 "within 5 s; check it")
+
+    # ------------------------------------------------------------------ the end, on every path
+    def _finish(self, ended: str, moved: bool, listener, sink) -> RunResult:
+        inst = self.inst
+        if moved:
+            stopped = self.turntable.stop_safely()
+            log.info("turntable stopped" if stopped else "turntable stop NOT confirmed: check it", why=ended)
+        self.turntable.remove_listener(listener)
+        try:
+            with inst.keeper.port_lock:
+                inst.ris.cancel_schedule()
+        except RishwError as exc:
+            log.error("pending timed latches not cancelled", error=str(exc))
+        self._stop_acquisition()
+        try:
+            summary = self._write_results(ended)
+        finally:
+            log.info("run ended", ended=ended, run=str(self.writer.path))
+            logs.remove_sink(sink)
+            self.writer.close()
+        try:
+            write_hdf5(self.writer.path, _everything(self.writer.path))
+        except Exception as exc:  # noqa: BLE001 - the JSON files hold everything already
+            log.error("run.h5 not written", error=str(exc))
+        return RunResult(self.writer.path, summary)
+
+    def _write_results(self, ended: str) -> dict:
+        writer, surface = self.writer, self.cfg.surface
+        logged = {s["index"] for s in read_stream_now(writer, "steps")}
+        for step in self.steps:
+            if step.index not in logged:  # not latched: still recorded, with what was planned
+                writer.append("steps", step.to_json())
+        position = read_stream_now(writer, "position")
+        acq = getattr(self, "_acq_result", None)
+        t_ns = acq.t_ns if acq is not None else np.zeros(0, dtype=np.int64)
+        dbm = acq.dbm if acq is not None else np.zeros(0)
+        latched = [s for s in self.steps if s.latched_ns is not None]
+        for step, angle in zip(latched, analysis.angles_at_switches([s.latched_ns for s in latched], position)):
+            step.angle_at_switch_deg = angle
+        steps = [s.to_json() for s in self.steps]
+        angle = analysis.angles_at(t_ns, position)
+        active = analysis.active_steps(t_ns, steps)
+        offset_db = self.cfg.link.offset_db(surface)
+        level_db = dbm - offset_db
+        sim = analysis.simulated_db(surface, self.plan.tables(), [s.plan_index for s in self.steps], active, angle)
+        for i in range(len(t_ns)):
+            writer.append("samples", {"t_ns": int(t_ns[i]), "dbm": float(dbm[i]), "angle_deg": _num(angle[i]),
+                                      "step": int(active[i]), "sim_dbm": _num(sim[i] + offset_db)})
+        samples = {"t_ns": t_ns, "dbm": dbm, "level_db": level_db, "sim_db": sim, "angle_deg": angle}
+        summary = analysis.summarize(self.spec, steps, samples, acq.lost if acq is not None else 0, ended,
+                                     {"sample_rate_hz": acq.rate_per_s if acq is not None else None})
+        summary["dead_time_ms"] = _dead_time_ms(t_ns, acq.period_s) if acq is not None else None
+        summary["steps_detail"] = steps
+        writer.write_json("summary.json", summary)
+        if len(t_ns):
+            try:
+                analysis.figure(writer.path / "level.png", samples, steps, f"{self.spec.name}: {self.spec.plan}, "
+                                f"{self.spec.sync}-synchronised, {self.spec.timing} timing ({ended})")
+            except Exception as exc:  # noqa: BLE001 - a figure never costs the data
+                log.error("level.png not written", error=str(exc))
+        return summary
+
+    def _write_metadata(self) -> None:
+        w = self.writer
+        w.write_text("session.toml", self.spec.to_toml())
+        w.write_json("chamber.json", self.chamber)
+        try:
+            import os
+            policy = {os.SCHED_FIFO: "SCHED_FIFO", os.SCHED_OTHER: "SCHED_OTHER"}.get(os.sched_getscheduler(0), "other")
+            nice = os.getpriority(os.PRIO_PROCESS, 0)
+        except (AttributeError, OSError):
+            policy, nice = "unknown", None
+        w.write_json("metadata.json", {
+            "versions": {p: _version(p) for p in ("rishw", "numpy", "pyserial", "python-can", "canopen", "pyvisa",
+                                                  "pyvisa-py", "h5py", "structlog")},
+            "python": platform.python_version(), "host": platform.node(), "kernel": platform.release(),
+            "scheduling": {"policy": policy, "nice": nice}, "instruments": self.inst.identities,
+            "started": {"utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "monotonic_ns": time.monotonic_ns()},
+            "plan": {"name": self.plan.name, "steps": len(self.steps), "flips": [s.flips for s in self.steps]},
+        })
+
+
+def read_stream_now(writer: RunWriter, stream: str) -> list[dict]:
+    writer.flush()
+    return read_stream(writer.path, stream)
+
+
+def _everything(path: Path) -> dict:
+    from rishw.store import read_run
+    return read_run(path)
+
+
+def _dead_time_ms(t_ns: np.ndarray, period_s: float) -> float:
+    """Time the meter did not measure: the gaps between readings beyond one period (re-arming)."""
+    if len(t_ns) < 2:
+        return 0.0
+    return float(np.sum(np.maximum(np.diff(t_ns) - period_s * 1e9, 0)) / 1e6)
+
+
+def _num(x) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def _version(package: str) -> str | None:
+    try:
+        return version(package)
+    except Exception:  # noqa: BLE001
+        return None

@@ -1,0 +1,54 @@
+"""A run's steps: what each must change on the surface, when it was planned, what happened."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class StepRecord:
+    index: int
+    plan_index: int  # the plan's step (plan.tables()[plan_index + 1] is the table after it)
+    angle_deg: float  # theta_k: the turntable angle at which step k should switch (sync = "angle")
+    plan_t_s: float  # its time in the plan, from the start angle (sync = "time")
+    rows: dict = field(repr=False)  # row -> states: what the step changes
+    crc: int = 0  # TABLE_CRC of the whole table after the step
+    flips: int = 0
+    planned_ns: int | None = None  # the switch instant (CLOCK_MONOTONIC), as last predicted
+    scheduled_ns: int | None = None  # the instant sent to the device (device timing)
+    scheduled_us: int | None = None  # the same, in the device's clock
+    seq: int | None = None
+    write_ns: int | None = None  # host timing: when the frame was written
+    latched_us: int | None = None  # LATCHED: the device's own latch instant
+    latched_ns: int | None = None  # that, in host time through the clock fit
+    angle_at_switch_deg: float | None = None  # from the position stream, at latched_ns
+    late: bool = False  # scheduled or written after its planned instant
+    reschedules: int = 0
+    crc_ok: bool | None = None
+
+    def to_json(self) -> dict:
+        data = {k: v for k, v in asdict(self).items() if k != "rows"}
+        data["rows"] = sorted(int(m) for m in self.rows)
+        if self.latched_ns is not None and self.planned_ns is not None:
+            # the latch (LATCHED, in host time) against the instant the stream last predicted
+            data["latch_error_us"] = (self.latched_ns - self.planned_ns) / 1e3
+        if self.angle_at_switch_deg is not None:
+            data["angle_error_deg"] = self.angle_at_switch_deg - self.angle_deg
+        if self.write_ns is not None and self.planned_ns is not None:
+            data["lateness_us"] = (self.write_ns - self.planned_ns) / 1e3
+        return data
+
+
+def step_records(plan, crc_of) -> list[StepRecord]:
+    """One record per step that changes something (a step that changes nothing is no switch)."""
+    records, table = [], plan.start_table
+    for i, step in enumerate(plan.steps):
+        changed = np.flatnonzero((step.table != table).any(axis=1))
+        if len(changed):
+            records.append(StepRecord(len(records), i, float(step.angle_deg), float(step.t_s),
+                                      {int(m): step.table[m].copy() for m in changed}, crc_of(step.table),
+                                      int(len(step.flips))))
+        table = step.table
+    return records

@@ -1,0 +1,162 @@
+"""The run directory: everything a measured run produced, written so a crash loses almost nothing.
+
+    runs/<UTC time>-<name>/
+        session.toml  chamber.json  metadata.json      what was asked, with what, on what
+        events.jsonl                                   the event log (structlog, JSON lines)
+        steps.jsonl  samples.jsonl  position.jsonl     the streams, one JSON object a line
+        summary.json  level.png  run.h5                written at the end
+
+Streams are appended and flushed at least every FLUSH_S (JSON Lines, as bluesky's
+JSONLinesWriter: a kill -9 leaves every line up to the last flush readable). A run without
+summary.json is unfinished; `read_run` says so. HDF5 (h5py) holds everything at the end, for
+MATLAB or pandas.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from rishw.errors import ConfigError, RishwError, os_error_text
+
+STREAMS = ("events", "steps", "samples", "position")
+FLUSH_S = 0.25
+
+
+def _jsonable(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    return str(value)
+
+
+class RunWriter:
+    def __init__(self, root: Path, name: str) -> None:
+        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
+        self.path = Path(root) / f"{stamp}-{name}"
+        try:
+            self.path.mkdir(parents=True)
+            self._files = {s: (self.path / f"{s}.jsonl").open("a", encoding="utf-8") for s in STREAMS}
+        except OSError as exc:
+            raise ConfigError(f"run directory {self.path}: {os_error_text(exc)}") from None
+        self.counts = dict.fromkeys(STREAMS, 0)
+        self._lock = threading.Lock()
+        self._closed = threading.Event()
+        self._flusher = threading.Thread(target=self._flush_often, name="run-flush", daemon=True)
+        self._flusher.start()
+
+    def append(self, stream: str, record: dict) -> None:
+        line = json.dumps(record, default=_jsonable)
+        with self._lock:
+            if self._closed.is_set():
+                return
+            self._files[stream].write(line + "\n")
+            self.counts[stream] += 1
+
+    def write_json(self, name: str, data) -> Path:
+        """A whole file at once (written aside, then renamed: never half a file)."""
+        path = self.path / name
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(data, indent=2, default=_jsonable) + "\n")
+        tmp.replace(path)
+        return path
+
+    def write_text(self, name: str, text: str) -> Path:
+        path = self.path / name
+        path.write_text(text)
+        return path
+
+    def flush(self) -> None:
+        with self._lock:
+            for fh in self._files.values():
+                if not fh.closed:
+                    fh.flush()
+
+    def _flush_often(self) -> None:
+        while not self._closed.wait(FLUSH_S):
+            self.flush()
+
+    def close(self) -> None:
+        self.flush()
+        with self._lock:
+            self._closed.set()
+            for fh in self._files.values():
+                fh.close()
+        self._flusher.join(timeout=1)
+
+
+def read_stream(path: Path, stream: str) -> list[dict]:
+    """Every complete line of a stream (a line cut by a crash is left out)."""
+    records = []
+    try:
+        text = (Path(path) / f"{stream}.jsonl").read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return records
+    for line in text.splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            break  # the last line, cut by a crash
+    return records
+
+
+def read_run(path: Path) -> dict:
+    """What a run directory holds, finished or not."""
+    path = Path(path)
+    if not (path / "events.jsonl").exists():
+        raise RishwError(f"{path}: not a run directory (no events.jsonl); give a folder under runs/")
+    run = {"path": str(path), "streams": {s: read_stream(path, s) for s in STREAMS}}
+    for name in ("summary", "metadata", "chamber"):
+        file = path / f"{name}.json"
+        run[name] = json.loads(file.read_text()) if file.exists() else None
+    run["finished"] = run["summary"] is not None
+    return run
+
+
+def list_runs(root: Path) -> list[dict]:
+    out = []
+    for path in sorted(Path(root).glob("*/events.jsonl")):
+        summary = path.parent / "summary.json"
+        info = json.loads(summary.read_text()) if summary.exists() else None
+        out.append({"path": str(path.parent), "finished": info is not None, "summary": info})
+    return out
+
+
+def write_hdf5(path: Path, run: dict) -> Path:
+    """One file with every stream as columns (h5py), the summary and the metadata as attributes."""
+    import h5py
+
+    out = Path(path) / "run.h5"
+    with h5py.File(out, "w") as h5:
+        for stream, records in run["streams"].items():
+            group = h5.create_group(stream)
+            keys = sorted({k for r in records for k, v in r.items() if isinstance(v, (int, float, str, type(None)))})
+            for key in keys:
+                values = [r.get(key) for r in records]
+                if all(isinstance(v, (int, float, type(None))) and not isinstance(v, bool) for v in values):
+                    group.create_dataset(key, data=np.array([np.nan if v is None else v for v in values],
+                                                            dtype=float if any(isinstance(v, float) or v is None
+                                                                               for v in values) else np.int64))
+                else:
+                    group.create_dataset(key, data=np.array(["" if v is None else str(v) for v in values],
+                                                            dtype=h5py.string_dtype()))
+        for name in ("summary", "metadata"):
+            if run.get(name):
+                h5.attrs[name] = json.dumps(run[name], default=_jsonable)
+    return out
+
+
+def now_utc() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+
+
+def wall_and_monotonic() -> dict:
+    return {"utc": now_utc(), "monotonic_ns": time.monotonic_ns()}

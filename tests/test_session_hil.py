@@ -1,0 +1,69 @@
+"""The measured run against the emulated chamber, judged by the emulator's truth (its backdoor):
+the true latch instants and the true turntable angle at them."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from emulator_process import emulator
+from rishw import config
+from rishw.emulators.backdoor import BackdoorClient
+from rishw.session import SessionSpec, connect, run, sections_from_endpoints
+from rishw.store import read_run
+
+HISTORY_S = 8.0  # clock fit history for the tests (a run's default is 20 s)
+
+
+@pytest.fixture(scope="module")
+def chamber():
+    with emulator("--drift-ppm", "40") as (ep, _), BackdoorClient(ep["backdoor"]) as backdoor:
+        with connect(sections_from_endpoints(ep)) as inst:
+            yield inst, backdoor
+
+
+def _run(chamber, tmp_path, **spec):
+    inst, backdoor = chamber
+    before = backdoor.call("latches")["count"]
+    result = run(SessionSpec(name="t", clock_history_s=HISTORY_S, **spec), config.load(None), inst, tmp_path)
+    latches = [e for e in backdoor.call("latches", since=before)["latches"] if e["source"] == "schedule"]
+    return result, latches
+
+
+def test_row_by_row_device_timed_against_the_truth(chamber, tmp_path):
+    inst, backdoor = chamber
+    result, latches = _run(chamber, tmp_path, plan="row-by-row")
+    s = result.summary
+    assert s["ended"] == "done" and s["steps_latched"] == s["steps"] == 16
+    steps = s["steps_detail"]
+    assert len(latches) == 16, "each step latched once on the device"
+    true_ns = np.array([e["host_ns"] for e in latches])
+    # latch error: the true latch against the instant the session booked
+    booked_ns = np.array([st["scheduled_ns"] for st in steps])
+    latch_error_us = np.abs(true_ns - booked_ns) / 1e3
+    assert np.percentile(latch_error_us, 99) <= 50, latch_error_us
+    # angle error: the true turntable angle at the true latch against theta_k
+    true_angle = np.array(backdoor.call("angles", times_ns=true_ns.tolist())["angles_deg"])
+    angle_error = np.abs(true_angle - np.array([st["angle_deg"] for st in steps]))
+    assert np.percentile(angle_error, 99) <= 0.01, angle_error
+    # the surface holds the final table, the table stands still, the run is complete on disk
+    state = backdoor.call("state")
+    assert state["queue_len"] == 0
+    assert not backdoor.call("turntable")["moving"]
+    assert s["collapse_events"] == 0 and s["lost_samples"] == 0
+    assert s["median_abs_error_db"] <= 1.0
+    on_disk = read_run(result.path)
+    assert on_disk["finished"] and len(on_disk["streams"]["samples"]) == s["samples"]
+    assert (result.path / "run.h5").exists() and (result.path / "level.png").exists()
+    assert any(e.get("event") == "run ended" and e.get("ended") == "done" for e in on_disk["streams"]["events"])
+    assert json.loads((result.path / "metadata.json").read_text())["instruments"]["powermeter"]
+
+
+def test_direct_switching_collapses_and_flip_budget_does_not(chamber, tmp_path):
+    direct, _ = _run(chamber, tmp_path, plan="direct")
+    assert direct.summary["collapse_events"] >= 1, "the whole table at once: the beam collapses for an instant"
+    budget, _ = _run(chamber, tmp_path, plan="flip-budget")
+    assert budget.summary["collapse_events"] == 0
+    assert budget.summary["median_abs_error_db"] <= 1.0
