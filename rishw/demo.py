@@ -1,4 +1,11 @@
-"""The main job for a fresh clone: everything the project can show, written to one folder."""
+"""The main job for a fresh clone: the paper's experiment, measured on the emulated chamber.
+
+Direct, row-by-row and flip-budget switching, each a measured run (`rishw run paper-PLAN
+--emulated`: the turntable turns 0 -> 10 deg at 10 deg/s, the RIS steps on its timed latches,
+the power meter logs the level), one run directory each; then the comparison of the three,
+measured against simulated, as a figure, a JSON file and a table. The simulation figures of
+earlier versions stay one command away: `rishw simulate --compare`.
+"""
 
 from __future__ import annotations
 
@@ -7,56 +14,72 @@ from pathlib import Path
 
 import numpy as np
 
-from rishw import plots
-from rishw.config import Config
-from rishw.model.pattern import half_power_width
-from rishw.tablefile import table_json
+from rishw import session
+from rishw.store import read_run
+
+PRESETS = ("paper-direct", "paper-row-by-row", "paper-flip-budget")
+COLUMNS = ("plan", "steps", "collapse_events", "worst_level_db", "median_abs_error_db", "angle_error_p99_mdeg",
+           "latch_error_p99_us", "samples", "lost_samples", "ended")
 
 
-def run(cfg: Config, out: Path, log=print) -> Path:
-    out.mkdir(parents=True, exist_ok=True)
-    s = cfg.surface
-    bits = s.geometry.bits
-    az = np.round(np.arange(-90, 90.0001, 0.1), 10) + 0.0  # no -0
-    offset = cfg.link.offset_db(s)
-
-    plots.feed_maps(s.feed.amplitude, s.feed.phase_rad, out / "feed.png", f"feed: {s.feed.kind}")
-    tables, cuts = {}, {}
-    for target in (0.0, 10.0):
-        table, phi0 = s.synthesize(target)
-        tables[target] = table
-        (out / f"table_{target:g}deg.json").write_text(
-            json.dumps(table_json(table, bits, az_deg=target, el_deg=0.0, phi0_rad=phi0)) + "\n")
-        level = s.level_db(table, az)
-        cuts[f"{target:g} deg table"] = level
-        log(f"table {target:g} deg: peak {level.max():.2f} dB at {az[np.argmax(level)]:g} deg, "
-            f"half-power width {half_power_width(az, level):.2f} deg, "
-            f"{level.max() + offset:.1f} dBm at {cfg.link.distance_m:g} m")
-    with (out / "pattern_cuts.csv").open("w") as fh:
-        fh.write("az_deg," + ",".join(f"level_db_{k.split()[0]}deg" for k in cuts) + "\n")
-        for i, a in enumerate(az):
-            fh.write(f"{a:g}," + ",".join(f"{v[i]:.4f}" for v in cuts.values()) + "\n")
-    plots.code_tables(list(tables.values()), [f"{k:g} deg" for k in tables], out / "tables.png", bits)
-    plots.pattern_cuts(az, cuts, out / "pattern_cuts.png", "azimuth cuts, el 0 deg")
-    track(cfg, out, log)
-    return out
+def run(cfg, out: Path, log=print, progress=None, emulator_args: tuple[str, ...] = ()) -> list[dict]:
+    rows, curves = [], {}
+    with session.chamber(cfg, emulated=True, emulator_args=emulator_args) as (inst, sections, _):
+        for name in PRESETS:
+            result = session.run(session.load(name), cfg, inst, out / "runs", sections, progress)
+            s = result.summary
+            rows.append({"plan": s["plan"], "steps": s["steps"], "collapse_events": s["collapse_events"],
+                         "worst_level_db": s["worst_level_db"], "median_abs_error_db": s["median_abs_error_db"],
+                         "angle_error_p99_mdeg": _p99(s["angle_error_deg"], 1e3),
+                         "latch_error_p99_us": _p99(s["latch_error_us"]), "samples": s["samples"],
+                         "lost_samples": s["lost_samples"], "ended": s["ended"], "run": str(result.path)})
+            curves[s["plan"]] = _curve(result.path, cfg.link.offset_db(cfg.surface))
+            log(f"{s['plan']:12s} done: {s['collapse_events']} collapse event(s), worst {s['worst_level_db']:.2f} dB")
+    (out / "compare.json").write_text(json.dumps(rows, indent=2) + "\n")
+    _figure(curves, out / "compare.png")
+    log(table(rows))
+    return rows
 
 
-def track(cfg: Config, out: Path, log=print) -> None:
-    """The paper's move with every plan (Fig. 6), and a large move where row-by-row fails."""
-    from rishw import plans, simulate
+def table(rows: list[dict]) -> str:
+    head = f"{'plan':12s} {'steps':>5s} {'collapses':>9s} {'worst dB':>9s} {'|meas-sim| dB':>13s} " \
+           f"{'angle err p99':>13s} {'latch err p99':>13s} {'samples':>7s} {'lost':>4s}"
+    lines = [head]
+    for r in rows:
+        lines.append(f"{r['plan']:12s} {r['steps']:5d} {r['collapse_events']:9d} {_f(r['worst_level_db'], 9, 2)} "
+                     f"{_f(r['median_abs_error_db'], 13, 2)} {_f(r['angle_error_p99_mdeg'], 9, 1)} mdeg "
+                     f"{_f(r['latch_error_p99_us'], 10, 1)} us {r['samples']:7d} {r['lost_samples']:4d}")
+    return "\n".join(lines)
 
-    for (start, stop, duration, flips), folder in (((0.0, 10.0, 1.0, 16), "track_0_10"),
-                                                   ((0.0, 30.0, 3.0, 32), "track_0_30")):
-        move = plans.Move(start, stop, duration)
-        log(f"terminal {start:g} -> {stop:g} deg in {duration:g} s:")
-        traces = {}
-        for name in plans.NAMES:
-            plan = plans.build(name, cfg.surface, move, flips=flips)
-            trace = simulate.run(cfg.surface, plan, 5e-4, cfg.transient)
-            r = simulate.write(out / folder / name, cfg.surface, cfg.link, plan, trace, cfg.transient)
-            traces[name] = trace
-            log(f"  {name:12s} worst {r['worst_level_db']:7.2f} dB, with switching transients "
-                f"{r['transient_worst_level_db']:7.2f} dB, at most {r['max_flips_per_step']} flips a step")
-        plots.overlay({n: tr.t_s * 1e3 for n, tr in traces.items()}, {n: tr.level_db for n, tr in traces.items()},
-                      out / folder / "compare.png", f"terminal {start:g} -> {stop:g} deg, transients on")
+
+def _curve(path: Path, offset_db: float) -> dict:
+    samples = read_run(path)["streams"]["samples"]
+    angle = np.array([np.nan if s["angle_deg"] is None else s["angle_deg"] for s in samples])
+    measured = np.array([s["dbm"] for s in samples]) - offset_db
+    simulated = np.array([np.nan if s["sim_dbm"] is None else s["sim_dbm"] for s in samples]) - offset_db
+    return {"angle_deg": angle, "measured_db": measured, "simulated_db": simulated}
+
+
+def _figure(curves: dict, path: Path) -> Path:
+    from rishw.plots import _save, plt
+
+    fig, ax = plt.subplots(figsize=(9, 5))
+    for i, (plan, c) in enumerate(curves.items()):
+        color = f"C{i}"
+        ax.plot(c["angle_deg"], c["measured_db"], color=color, lw=0.8, label=f"{plan}, measured")
+        ax.plot(c["angle_deg"], c["simulated_db"], color=color, lw=0.8, ls="--", alpha=0.7,
+                label=f"{plan}, simulated (steady)")
+    ax.set_xlabel("turntable angle (deg)")
+    ax.set_ylabel("level toward the terminal (dB re broadside peak)")
+    ax.set_title("the paper's experiment on the emulated chamber: 0 -> 10 deg at 10 deg/s")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower left")
+    return _save(fig, path)
+
+
+def _p99(d: dict | None, scale: float = 1.0) -> float | None:
+    return None if not d else d["p99"] * scale
+
+
+def _f(x, width: int, digits: int) -> str:
+    return f"{'n/a':>{width}s}" if x is None else f"{x:{width}.{digits}f}"

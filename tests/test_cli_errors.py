@@ -252,3 +252,27 @@ def test_a_bug_is_one_line_and_the_traceback_only_on_request(capsys, monkeypatch
     assert main(["feed"]) == 1
     err = capsys.readouterr().err
     assert "Traceback" in err and err.strip().endswith("(set RISHW_DEBUG=1 for the traceback)")
+
+
+# ---------------------------------------------------------------------------- session files
+@pytest.mark.parametrize("text, needle", [
+    ('plan = "row-by-row"\nspeeed_deg_s = 10\n', "unknown key 'speeed_deg_s'"),
+    ('plan = "zigzag"\n', "session plan = 'zigzag'"),
+    ('speed_deg_s = 0\n', "session speed_deg_s = 0: must be > 0"),
+    ('from_deg = 10\nto_deg = 5\n', "must be above from_deg"),
+    ('steps = 2.5\n', "session steps = 2.5: must be a whole number"),
+    ('timing = "soon"\n', "session timing = 'soon'"),
+    ('plan = "row-by-row"\nswitch_deg = 5\n', "only the direct plan has one switch"),
+    ('plan = [1, 2\n', "not valid TOML"),
+])
+def test_bad_session_files_name_the_key_and_nothing_moves(capsys, tmp_path, text, needle):
+    session = tmp_path / "bad.toml"
+    session.write_text(text)
+    assert needle in fails(capsys, "run", str(session), "--emulated", "--out", str(tmp_path / "runs"))
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
+
+
+def test_run_needs_a_session_and_a_chamber(capsys, tmp_path):
+    assert "give a SESSION" in fails(capsys, "run")
+    assert "no such file and no such preset" in fails(capsys, "run", "paper-nothing")
+    assert "no [ris] section" in fails(capsys, "run", "paper-direct", "--out", str(tmp_path / "runs"))

@@ -1,17 +1,20 @@
 import json
+from pathlib import Path
 
 from rishw.cli import main
 
 
-def test_demo_writes_its_folder(tmp_path, capsys):
+def test_demo_measures_the_three_plans_on_the_emulated_chamber(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert str(out.resolve()) in printed.splitlines()[-1], "the folder is named at the end"
-    for name in ("feed.png", "tables.png", "pattern_cuts.png", "pattern_cuts.csv", "table_0deg.json", "table_10deg.json"):
-        assert (out / name).stat().st_size > 0, name
-    assert json.loads((out / "table_10deg.json").read_text())["az_deg"] == 10.0
-    for move in ("track_0_10", "track_0_30"):
-        assert (out / move / "compare.png").exists()
-        for plan in ("direct", "row-by-row", "flip-budget"):
-            assert json.loads((out / move / plan / "summary.json").read_text())["plan"] == plan
+    rows = {r["plan"]: r for r in json.loads((out / "compare.json").read_text())}
+    assert set(rows) == {"direct", "row-by-row", "flip-budget"}
+    assert rows["direct"]["collapse_events"] >= 1, "direct switching: the beam collapses"
+    assert rows["row-by-row"]["collapse_events"] == 0 and rows["flip-budget"]["collapse_events"] == 0
+    for r in rows.values():
+        assert r["ended"] == "done" and r["median_abs_error_db"] <= 1.0 and r["lost_samples"] == 0
+        assert (Path(r["run"]) / "summary.json").exists() and (Path(r["run"]) / "run.h5").exists()
+    assert (out / "compare.png").stat().st_size > 0
+    assert "collapses" in printed, "the table is printed"

@@ -211,6 +211,27 @@ def test_cancel_schedule(chamber):
         host_knows_the_truth(ris, backdoor)
 
 
+def test_a_far_future_schedule_leaves_the_controller_answering(chamber):
+    endpoints, backdoor = chamber
+    with RisController(endpoints["ris"]) as ris:
+        ris.write_table(TABLES[0])
+        ris.schedule(2**63, {0: TABLES[1][0]})  # valid, and never due
+        assert ris.status().queue_len == 1, "the controller still answers"
+        ris.cancel_schedule()
+        host_knows_the_truth(ris, backdoor)
+
+
+def test_the_driver_follows_latched_reports(chamber):
+    endpoints, backdoor = chamber
+    with RisController(endpoints["ris"]) as ris:
+        ris.write_table(TABLES[0])
+        ris.schedule(ris.time_us() + 100_000, {3: TABLES[1][3]})
+        assert len(ris.poll_events(2.0)) == 1
+        np.testing.assert_array_equal(ris.table, true_table(backdoor)), "what the driver says the surface shows"
+        ris.write_table(TABLES[0], verify=False)  # trusts ris.table: row 3 must be written back
+        np.testing.assert_array_equal(true_table(backdoor), TABLES[0])
+
+
 def test_clock_fit_tracks_the_device_and_starts_afresh_after_a_restart():
     with emulator("--drift-ppm", "50") as (endpoints, _), BackdoorClient(endpoints["backdoor"]) as backdoor, \
             RisController(endpoints["ris"]) as ris:

@@ -67,3 +67,22 @@ def test_direct_switching_collapses_and_flip_budget_does_not(chamber, tmp_path):
     budget, _ = _run(chamber, tmp_path, plan="flip-budget")
     assert budget.summary["collapse_events"] == 0
     assert budget.summary["median_abs_error_db"] <= 1.0
+
+
+def test_host_timing_writes_each_step_on_its_deadline(chamber, tmp_path):
+    """The step process writes each frame early by its wire time and the device's processing, so
+    the true latch lands on the deadline."""
+    inst, backdoor = chamber
+    before = backdoor.call("latches")["count"]
+    result = run(SessionSpec(name="t", timing="host", clock_history_s=HISTORY_S), config.load(None), inst, tmp_path,
+                 {"ris": {"processing_delay_s": 100e-6}})
+    s = result.summary
+    assert s["ended"] == "done" and s["steps_latched"] == 16 and s["lateness_us"] is not None
+    latches = [e for e in backdoor.call("latches", since=before)["latches"] if e["source"] == "write_rows"]
+    assert len(latches) == 16
+    steps = s["steps_detail"]
+    error_us = np.abs(np.array([e["host_ns"] for e in latches]) - np.array([st["planned_ns"] for st in steps])) / 1e3
+    assert np.percentile(error_us, 99) <= 300, error_us
+    true_angle = np.array(backdoor.call("angles", times_ns=[e["host_ns"] for e in latches])["angles_deg"])
+    assert np.percentile(np.abs(true_angle - [st["angle_deg"] for st in steps]), 99) <= 0.01
+    assert s["collapse_events"] == 0

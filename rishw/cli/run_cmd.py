@@ -54,7 +54,7 @@ def cmd_run(args) -> int:
     with signals_raise():
         try:
             with session.chamber(cfg, args.emulated, emulator_args) as (inst, sections, _):
-                with Progress(spec) as progress:
+                with Progress(spec.name) as progress:
                     result = session.run(spec, cfg, inst, root, sections, progress.update)
         except Interrupted as exc:
             print(f"rishw run: {exc.signal_name}: run aborted, turntable stopped", file=sys.stderr)
@@ -87,9 +87,8 @@ class Progress:
     """A live line (angle, step, level) on a terminal, drawn by rich; plain lines once a second
     otherwise. Updated from the drivers' threads, drawn from its own (never blocks them)."""
 
-    def __init__(self, spec) -> None:
-        self.spec = spec
-        self.state = {"phase": "connecting", "angle_deg": None, "step": -1, "level_dbm": None}
+    def __init__(self, title: str) -> None:
+        self.state = {"title": title, "phase": "connecting", "angle_deg": None, "step": -1, "level_dbm": None}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._draw, name="run-progress", daemon=True)
 
@@ -100,7 +99,7 @@ class Progress:
         s = self.state
         angle = "--" if s["angle_deg"] is None else f"{s['angle_deg']:8.3f} deg"
         level = "--" if s["level_dbm"] is None else f"{s['level_dbm']:7.2f} dBm"
-        return f"{self.spec.name}: {s['phase']:<28s} {angle}  step {s['step'] + 1:3d}  {level}"
+        return f"{s['title']}: {s['phase']:<28s} {angle}  step {s['step'] + 1:3d}  {level}"
 
     def _draw(self) -> None:
         if sys.stderr.isatty():

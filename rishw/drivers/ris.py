@@ -240,6 +240,19 @@ class RisController:
                 return None
             self._receive(remaining)
 
+    def poll_replies(self, seqs) -> dict:
+        """Read what has arrived and return the replies to the given seqs (frames another process
+        wrote to this port: the step process of host timing); LATCHED reports go to `events`."""
+        self._receive(0.0)
+        wanted = set(seqs)
+        found = {m.seq: m for m in self._inbox if m.seq in wanted}
+        self._inbox = [m for m in self._inbox if m.seq not in wanted]
+        return found
+
+    def port_fd(self) -> int:
+        """The port's file descriptor, for a process that writes to it (serial, pty or socket://)."""
+        return self.port.fileno()
+
     def _receive(self, wait_s: float) -> None:
         """Decode what has arrived, waiting up to wait_s for a first byte; rx_ns: when it was read.
 

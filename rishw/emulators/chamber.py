@@ -123,6 +123,7 @@ class Chamber:
 
     def endpoints(self) -> dict:
         return {"ris": self.ris_pty.address, "ris_tcp": self.ris_tcp.address, "ris_baud": self.settings.baud,
+                "ris_processing_delay_s": self.settings.processing_delay_s,
                 "turntable_can": {"interface": "slcan", "channel": self.can_adapters[0].port.address,
                                   "channel_tcp": self.can_adapters[1].port.address, "bitrate": CAN_BITRATE,
                                   "node_id": DRIVE_NODE_ID, "counts_per_deg": self.world.axis.limits.counts_per_deg},

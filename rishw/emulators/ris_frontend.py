@@ -81,7 +81,8 @@ class RisFrontend(SelectLoop):
         while self.running:
             now = time.monotonic_ns()
             deadline = self._next_deadline()
-            timeout = None if deadline is None else max(0.0, (deadline - now) / 1e9)
+            # at most a second: a valid far-future latch (t_us = 2**63) must not overflow select
+            timeout = 1.0 if deadline is None else min(1.0, max(0.0, (deadline - now) / 1e9))
             readable = self.wait([fd for p in self.ports for fd in p.fds()], timeout)
             woke = time.monotonic_ns()  # bytes became readable no later than this
             for p in self.ports:

@@ -28,8 +28,8 @@ def chamber(cfg, emulated: bool = False, emulator_args: tuple[str, ...] = ()):
 
 
 def run(spec: SessionSpec, cfg, inst: Instruments, runs_root: Path, sections: dict | None = None,
-        progress=None) -> RunResult:
-    return Run(spec, cfg, inst, runs_root, sections, progress).execute()
+        progress=None, plan=None) -> RunResult:
+    return Run(spec, cfg, inst, runs_root, sections, progress, plan).execute()
 
 
 __all__ = ["Instruments", "Run", "RunResult", "SessionSpec", "chamber", "connect", "load", "presets", "run"]

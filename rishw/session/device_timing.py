@@ -17,7 +17,6 @@ import time
 import structlog
 
 from rishw.drivers.ris import RisError
-from rishw.drivers.turntable.base import TurntableError
 from rishw.session.angle_fit import AngleFit
 
 log = structlog.get_logger("rishw.session")
@@ -28,41 +27,67 @@ RESCHEDULE_US = 300.0  # a prediction that moved more than this rebooks what is 
 LOOP_S = 0.002
 
 
-class DeviceTimedSteps:
+class TimedSteps:
+    """What both timings share: predictions, and the window of steps still to handle (from the
+    first not yet latched to the first beyond the horizon; never the whole plan per loop)."""
+
     def __init__(self, run, fit: AngleFit) -> None:
-        self.run = run
+        self.run, self.fit = run, fit
         self.ris = run.inst.ris
         self.lock = run.inst.keeper.port_lock
-        self.fit = fit
         self.steps = run.steps
-        self.by_seq: dict[int, object] = {}
+        self.first = 0  # steps before it have latched
 
     def predict(self, line, step) -> int:
         if self.run.spec.sync == "angle":
             return line.time_at(step.angle_deg)
         return line.time_at(self.run.spec.from_deg) + int(step.plan_t_s * 1e9)
 
+    def done(self) -> bool:
+        while self.first < len(self.steps) and self.steps[self.first].latched_us is not None:
+            self.first += 1
+        return self.first == len(self.steps)
+
+    def check_deadline(self, deadline_s: float, what: str) -> None:
+        if time.monotonic() > deadline_s:
+            missing = [s.index for s in self.steps[self.first:] if s.latched_us is None]
+            raise RisError(f"steps {missing[:10]}{' ...' if len(missing) > 10 else ''} {what}; check the RIS link")
+
+    def window(self, line, now: int) -> list:
+        """The steps not latched up to the horizon, each with its newest prediction."""
+        out = []
+        for step in self.steps[self.first:]:
+            if step.latched_us is None:
+                step.planned_ns = self.predict(line, step)
+                if step.planned_ns - now > HORIZON_S * 1e9:
+                    break
+                out.append(step)
+        return out
+
+
+class DeviceTimedSteps(TimedSteps):
+    def __init__(self, run, fit: AngleFit) -> None:
+        super().__init__(run, fit)
+        self.by_seq: dict[int, object] = {}
+
     def execute(self, deadline_s: float) -> None:
         """Until every step has latched; an error if one has not by deadline_s (monotonic)."""
         queue_room = max(1, self.ris.info.queue_depth - 1)
-        while any(s.latched_us is None for s in self.steps):
-            now = time.monotonic_ns()
-            if time.monotonic() > deadline_s:
-                missing = [s.index for s in self.steps if s.latched_us is None]
-                raise RisError(f"steps {missing} never latched (no LATCHED report); check the RIS link")
-            self.run.turntable.latest()  # the link and a fresh sample, or an error
+        while not self.done():
+            self.check_deadline(deadline_s, "never latched (no LATCHED report)")
+            self.run.check()  # the link, a fresh sample, no fault, the meter measuring, the table turning
             line = self.fit.line()
             if line is not None:
-                for step in self.steps:
-                    if step.latched_us is None:
-                        step.planned_ns = self.predict(line, step)
-                self._book(now, queue_room)
+                now = time.monotonic_ns()
+                self._book(self.window(line, now), now, queue_room)
             self._collect()
             time.sleep(LOOP_S)
 
-    def _book(self, now: int, queue_room: int) -> None:
+    def _book(self, window: list, now: int, queue_room: int) -> None:
         fit = self.ris.clock
-        pending = [s for s in self.steps if s.seq is not None and s.latched_us is None]
+        # bookings go in order, so the booked steps follow the first one not latched
+        pending = [s for s in self.steps[self.first:self.first + queue_room + 1] if s.seq is not None
+                   and s.latched_us is None]
         moved = [s for s in pending if abs(s.planned_ns - s.scheduled_ns) > RESCHEDULE_US * 1e3]
         soonest = min((s.scheduled_ns for s in pending), default=None)
         if moved and soonest is not None and soonest - now > 2 * MIN_LEAD_S * 1e9:
@@ -74,11 +99,11 @@ class DeviceTimedSteps:
                     s.seq, s.reschedules = None, s.reschedules + 1
             log.info("steps rebooked: the predicted instants moved", steps=[s.index for s in pending],
                      by_us=round(max(abs(s.planned_ns - s.scheduled_ns) for s in moved) / 1e3, 1))
-        booked = sum(1 for s in self.steps if s.seq is not None and s.latched_us is None)
-        for step in self.steps:
+        booked = sum(1 for s in pending if s.seq is not None)
+        for step in window:
             if step.seq is not None or step.latched_us is not None:
                 continue
-            if booked >= queue_room or step.planned_ns - now > HORIZON_S * 1e9:
+            if booked >= queue_room:
                 break  # in order: a later step never goes before an earlier one
             at_ns = max(step.planned_ns, time.monotonic_ns() + int(MIN_LEAD_S * 1e9))
             step.late = step.late or at_ns > step.planned_ns

@@ -23,10 +23,12 @@ def sections_of(cfg) -> dict[str, dict]:
 def sections_from_endpoints(ep: dict, turntable: str = "can") -> dict[str, dict]:
     """The chamber config of an emulated chamber's endpoints (its backdoor is not a config)."""
     can = ep["turntable_can"]
-    tt = ({"kind": "can", "interface": can["interface"], "channel": can["channel"], "bitrate": can["bitrate"],
+    # the CAN adapter by its socket:// endpoint: the pty hop is a kworker that a busy host delays (docs/architecture.md)
+    tt = ({"kind": "can", "interface": can["interface"], "channel": can["channel_tcp"], "bitrate": can["bitrate"],
            "node_id": can["node_id"], "counts_per_deg": can["counts_per_deg"]} if turntable == "can"
           else {"kind": "serial", "port": ep["turntable_serial"]})
-    return {"ris": {"port": ep["ris"], "baud": ep["ris_baud"]}, "turntable": tt,
+    return {"ris": {"port": ep["ris"], "baud": ep["ris_baud"], "processing_delay_s": ep["ris_processing_delay_s"]},
+            "turntable": tt,
             "powermeter": {"resource": ep["powermeter"]}}
 
 
@@ -49,7 +51,7 @@ def make_ris(settings: dict, port: str | None = None, baud: int | None = None) -
     url = port or settings.get("port")
     if not url:
         raise ConfigError("no RIS controller: give --port URL (a device path, a pty, socket://HOST:PORT) or [ris] port")
-    for key in ("baud", "retries", "reconnect_s", "timeout_s"):
+    for key in ("baud", "retries", "reconnect_s", "timeout_s", "processing_delay_s"):
         _number(settings, key, "[ris]")
     kwargs = {k: settings[k] for k in ("retries", "reconnect_s", "timeout_s") if k in settings}
     return RisController(url, baud or settings.get("baud", 115200), **kwargs)

@@ -24,11 +24,13 @@ import structlog
 import firmware_protocol as fp
 from rishw import logs
 from rishw.drivers.powermeter import PowerMeterError
+from rishw.drivers.turntable.base import TurntableError, TurntableFault
 from rishw.errors import ConfigError, RishwError
 from rishw.interrupts import Interrupted
 from rishw.session import analysis
 from rishw.session.angle_fit import AngleFit
 from rishw.session.device_timing import DeviceTimedSteps
+from rishw.session.host_timing import HostTimedSteps
 from rishw.session.instruments import Instruments
 from rishw.session.spec import SessionSpec
 from rishw.session.steps import StepRecord, step_records
@@ -37,6 +39,7 @@ from rishw.store import RunWriter, read_stream, write_hdf5
 log = structlog.get_logger("rishw.session")
 
 MOVE_TIMEOUT_S = 120.0
+STALL_S = 1.0  # below half the run's speed this long after the start: the table stopped turning
 BURST = 100  # readings per FETC?: 50 ms at a 0.5 ms aperture
 
 
@@ -48,8 +51,9 @@ class RunResult:
 
 class Run:
     def __init__(self, spec: SessionSpec, cfg, inst: Instruments, runs_root: Path, chamber: dict | None = None,
-                 progress=None) -> None:
+                 progress=None, plan=None) -> None:
         self.spec, self.cfg, self.inst = spec, cfg, inst
+        self.given_plan = plan  # a plan made elsewhere (a benchmark's), instead of the spec's
         self.turntable = inst.turntable
         self.runs_root = Path(runs_root)
         self.chamber = chamber or {}
@@ -60,6 +64,7 @@ class Run:
         self._acq_stop = threading.Event()
         self._acq = None
         self._acq_error: Exception | None = None
+        self._slow_since: float | None = None
 
     # ------------------------------------------------------------------ the whole run
     def execute(self) -> RunResult:
@@ -72,6 +77,7 @@ class Run:
         listener = self._position_listener(fit)
         ended, moved = "done", False
         try:
+            self.progress(title=self.spec.name, phase="preparing", step=-1, angle_deg=None, level_dbm=None)
             self._write_metadata()
             log.info("run started", run=str(writer.path), plan=self.spec.plan, sync=self.spec.sync,
                      timing=self.spec.timing, steps=len(self.steps))
@@ -106,7 +112,7 @@ class Run:
         if spec.speed_deg_s > tt.max_speed_deg_s:
             raise ConfigError(f"session speed_deg_s = {spec.speed_deg_s:g} is above the turntable's "
                               f"max_speed_deg_s = {tt.max_speed_deg_s:g}; nothing moved")
-        plan = spec.build_plan(self.cfg.surface)
+        plan = self.given_plan or spec.build_plan(self.cfg.surface)
         if plan.shape != (info.rows, info.cols) or plan.bits != info.bits:
             raise ConfigError(f"session plan {spec.plan!r} is for a {plan.shape[0]} x {plan.shape[1]}, "
                               f"{plan.bits}-bit surface; the controller drives {info.rows} x {info.cols}, "
@@ -114,19 +120,16 @@ class Run:
         if spec.timing == "device" and not info.capabilities & fp.CAP_SCHEDULE:
             raise ConfigError("session timing = \"device\": this RIS controller has no timed latch queue "
                               "(INFO capabilities); use timing = \"host\"; nothing moved")
-        if spec.timing == "host":
-            raise ConfigError("session timing = \"host\" is not built yet (docs/session.md); use timing = "
-                              "\"device\"; nothing moved")
         self.steps = step_records(plan, self.inst.ris.crc_of)
         return plan
 
     # ------------------------------------------------------------------ phases
     def _prepare(self) -> None:
         spec, inst = self.spec, self.inst
-        if spec.timing == "device":
-            inst.keeper.wait_ready(spec.clock_history_s, spec.clock_history_s + 30.0,
-                                   on_wait=lambda s: self.progress(phase=f"clock fit: {s:.0f} of "
-                                                                         f"{spec.clock_history_s:g} s of history"))
+        # device timing books in the device's clock; host timing only reads latch instants in it
+        history_s = spec.clock_history_s if spec.timing == "device" else min(spec.clock_history_s, 1.0)
+        inst.keeper.wait_ready(history_s, history_s + 30.0,
+                               on_wait=lambda s: self.progress(phase=f"clock fit: {s:.0f} of {history_s:g} s"))
         with inst.keeper.port_lock:
             inst.ris.write_table(self.plan.start_table)
         log.info("start table written and verified", crc=f"0x{inst.ris.crc_of(self.plan.start_table):04x}")
@@ -148,7 +151,11 @@ class Run:
     def _complete(self, fit: AngleFit) -> None:
         spec = self.spec
         span_s = (spec.preroll_deg + spec.to_deg - spec.from_deg) / spec.speed_deg_s
-        DeviceTimedSteps(self, fit).execute(time.monotonic() + span_s + 5.0)
+        if spec.timing == "device":
+            DeviceTimedSteps(self, fit).execute(time.monotonic() + span_s + 5.0)
+        else:
+            delay = float(self.chamber.get("ris", {}).get("processing_delay_s", 0.0))
+            HostTimedSteps(self, fit, delay).execute(time.monotonic() + span_s + 5.0)
         end = spec.to_deg + spec.postroll_deg
         self.turntable.wait_for(lambda s: s.angle_deg >= end, spec.postroll_deg / spec.speed_deg_s + 5.0)
         self.turntable.stop()
@@ -164,6 +171,24 @@ class Run:
             raise RishwError(f"the surface does not hold the plan's final table (CRC 0x{crc:04x}, wanted "
                              f"0x{wanted:04x}); check the RIS controller")
         log.info("final table verified", crc=f"0x{crc:04x}")
+
+    def check(self) -> None:
+        """Called by the step loops: a dead link, a drive fault, a failed acquisition or a table
+        that stopped turning ends the run at once, not when the steps time out."""
+        sample = self.turntable.latest()
+        fault = self.turntable.fault()
+        if fault:
+            raise TurntableFault(f"{self.turntable.name}: drive fault during the run: {fault}")
+        if self._acq_error is not None:
+            raise self._acq_error
+        if sample.velocity_deg_s is not None and sample.velocity_deg_s < 0.5 * self.spec.speed_deg_s:
+            self._slow_since = self._slow_since or time.monotonic()
+            if time.monotonic() - self._slow_since > STALL_S:
+                raise TurntableError(f"{self.turntable.name}: the table stopped turning at {sample.angle_deg:.3f} deg "
+                                     f"during the run (soft limits {self.turntable.min_deg:g} .. "
+                                     f"{self.turntable.max_deg:g} deg)")
+        else:
+            self._slow_since = None
 
     # ------------------------------------------------------------------ streams
     def _position_listener(self, fit: AngleFit):

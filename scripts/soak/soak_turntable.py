@@ -2,7 +2,7 @@
 beside it (a busy 2-core host), counting false trips: a lost link on our side, or the drive's
 heartbeat consumer stopping it (0x8130). A healthy host must see none.
 
-    python scripts/soak/soak_turntable.py [--minutes 10] [--hogs 2]
+    python scripts/soak/soak_turntable.py [--minutes 10] [--hogs 2] [--pty]
 """
 
 from __future__ import annotations
@@ -26,6 +26,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--hogs", type=int, default=2)
+    ap.add_argument("--pty", action="store_true",
+                    help="the emulated CAN adapter by its pty (default: its socket:// endpoint; see docs/turntable.md)")
     args = ap.parse_args()
     logs.configure(level="warning")
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.hogs)]
@@ -34,7 +36,8 @@ def main() -> int:
     try:
         with emulator() as (ep, _), BackdoorClient(ep["backdoor"]) as backdoor:
             can = ep["turntable_can"]
-            with Cia402Turntable(can["channel"], node_id=can["node_id"], counts_per_deg=can["counts_per_deg"]) as tt:
+            channel = can["channel"] if args.pty else can["channel_tcp"]
+            with Cia402Turntable(channel, node_id=can["node_id"], counts_per_deg=can["counts_per_deg"]) as tt:
                 end = time.monotonic() + args.minutes * 60
                 target = 30.0
                 while time.monotonic() < end:

@@ -1,0 +1,131 @@
+"""Host timing, for controllers without a timed latch queue: the step process
+(rishw.realtime.step_process) writes each step's prepared WRITE_ROWS-and-latch frame at its
+deadline; this side predicts the deadlines, hands them over ahead, and reads and checks every
+acknowledgement (its t_us is the latch instant, in the device clock).
+
+While the steps run, the step process is the port's only writer: the session holds the port
+lock (the clock keeper pauses; its fit carries the ~2 s of a run) and only reads.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import subprocess
+import sys
+import time
+
+import structlog
+
+from rishw.drivers.ris import RisError
+from rishw.session.device_timing import LOOP_S, MIN_LEAD_S, RESCHEDULE_US, TimedSteps
+
+log = structlog.get_logger("rishw.session")
+
+READY_TIMEOUT_S = 10.0
+
+
+class HostTimedSteps(TimedSteps):
+    def __init__(self, run, fit, processing_delay_s: float = 0.0) -> None:
+        super().__init__(run, fit)
+        self.processing_ns = int(processing_delay_s * 1e9)
+        self.prepared = {}
+        self.sent_ns: dict[int, int] = {}  # k -> the deadline last handed over
+        self.written: dict[int, object] = {}  # seq -> step, written and not yet acknowledged
+
+    def execute(self, deadline_s: float) -> None:
+        with self.run.inst.keeper.port_lock:
+            prepared = self.ris.prepare(self.run.plan).steps  # every frame encoded before the first is due
+            if len(prepared) != len(self.steps):
+                raise RisError("the prepared frames do not match the plan's steps")
+            for step, frame in zip(self.steps, prepared):
+                step.seq = frame.seq
+                self.prepared[step.index] = frame
+            proc, commands, replies = self._start()
+            try:
+                self._steps(commands, replies, deadline_s)
+                commands.write(json.dumps({"end": True}) + "\n")
+                commands.flush()
+                proc.wait(timeout=2.0)
+            finally:
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+                commands.close()
+                replies.close()
+
+    def _start(self):
+        cmd_r, cmd_w = os.pipe()
+        rep_r, rep_w = os.pipe()
+        fd = self.ris.port_fd()
+        env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
+        proc = subprocess.Popen([sys.executable, "-m", "rishw.realtime.step_process", str(fd), str(cmd_r),
+                                 str(rep_w)], pass_fds=(fd, cmd_r, rep_w), env=env)
+        os.close(cmd_r)
+        os.close(rep_w)
+        commands, replies = os.fdopen(cmd_w, "w"), os.fdopen(rep_r, "rb", buffering=0)
+        ready = self._line(replies, READY_TIMEOUT_S)
+        if ready is None or not ready.get("ready"):
+            proc.kill()
+            raise RisError(f"the step process did not start within {READY_TIMEOUT_S:g} s")
+        if ready["missing"]:
+            log.warning("step process without " + ", ".join(ready["missing"]) + "; a busy host may delay steps "
+                        "(needs CAP_SYS_NICE / CAP_IPC_LOCK)")
+        self._buffer = b""
+        return proc, commands, replies
+
+    def _line(self, replies, timeout_s: float):
+        if not select.select([replies], [], [], timeout_s)[0]:
+            return None
+        return json.loads(replies.readline() or b"null")
+
+    def _steps(self, commands, replies, deadline_s: float) -> None:
+        wire_ns = {k: int(len(f.frame) * 10e9 / self.ris.baudrate) for k, f in self.prepared.items()}
+        while not self.done():
+            self.check_deadline(deadline_s, "not acknowledged")
+            self.run.check()
+            line = self.fit.line()
+            if line is not None:
+                now = time.monotonic_ns()
+                self._hand_over(self.window(line, now), now, commands, wire_ns)
+            self._collect(replies)
+            time.sleep(LOOP_S)
+
+    def _hand_over(self, window: list, now: int, commands, wire_ns: dict) -> None:
+        for step in window:
+            if step.write_ns is not None:
+                continue
+            sent = self.sent_ns.get(step.index)
+            if sent is not None and (abs(step.planned_ns - sent) <= RESCHEDULE_US * 1e3
+                                     or sent - now < 2 * MIN_LEAD_S * 1e9):
+                continue  # handed over and still right, or too close to touch
+            if sent is not None:
+                step.reschedules += 1
+            lead = wire_ns[step.index] + self.processing_ns
+            commands.write(json.dumps({"k": step.index, "deadline_ns": step.planned_ns, "lead_ns": lead,
+                                       "frame": self.prepared[step.index].frame.hex()}) + "\n")
+            commands.flush()
+            self.sent_ns[step.index] = step.scheduled_ns = step.planned_ns
+
+    def _collect(self, replies) -> None:
+        while select.select([replies], [], [], 0)[0]:
+            chunk = replies.read(65536)
+            if not chunk:
+                raise RisError("the step process ended before the steps were written")
+            self._buffer += chunk
+            *lines, self._buffer = self._buffer.split(b"\n")
+            for raw in lines:
+                msg = json.loads(raw)
+                step = self.steps[msg["k"]]
+                step.write_ns = msg["write_ns"]
+                step.late = step.late or step.write_ns > step.planned_ns
+                self.written[step.seq] = step
+        for seq, reply in self.ris.poll_replies(self.written).items():
+            step = self.written.pop(seq)
+            if not hasattr(reply, "t_us"):
+                raise RisError(f"step {step.index}: the controller refused its frame ({reply})")
+            step.latched_us = reply.t_us
+            step.latched_ns = self.ris.clock.host_ns(reply.t_us)
+            self.ris.table = self.run.plan.steps[step.plan_index].table  # acknowledged: the surface shows it
+            self.run.on_latched(step)

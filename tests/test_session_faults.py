@@ -1,0 +1,127 @@
+"""Faults mid-run, each ending with the turntable stopped (the emulator's truth), the run readable
+and the reason logged. `rishw run` runs as its own process against an emulated chamber started
+separately, driven through the chamber config it wrote, exactly as a real chamber is."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from emulator_process import emulator
+from rishw.emulators.backdoor import BackdoorClient
+from rishw.store import read_run
+
+SESSION = """plan = "row-by-row"
+from_deg = 0.0
+to_deg = 10.0
+speed_deg_s = 5.0
+clock_history_s = 3.0
+"""
+
+
+@pytest.fixture
+def chamber(tmp_path):
+    config = tmp_path / "chamber.toml"
+    with emulator("--chamber-config", str(config)) as (ep, _), BackdoorClient(ep["backdoor"]) as backdoor:
+        session = tmp_path / "faulty.toml"
+        session.write_text(SESSION)
+        yield config, session, backdoor, tmp_path / "runs"
+
+
+def _start(config: Path, session: Path, runs: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "rishw", "run", str(session), "--config", str(config),
+                             "--out", str(runs)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_turning(backdoor, proc, timeout: float = 60.0) -> None:
+    """Until the table turns at the run's speed (events, not sleeps: the backdoor's truth)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        if backdoor.call("turntable")["velocity_deg_s"] > 4.0:
+            return
+        time.sleep(0.02)
+    raise AssertionError("the run never started turning")
+
+
+def _stopped_within(backdoor, seconds: float) -> bool:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        if not backdoor.call("turntable")["moving"]:
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def _the_run(runs: Path) -> dict:
+    (path,) = [p for p in runs.iterdir() if p.is_dir()]
+    return read_run(path)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_mid_run_stops_the_table_and_ends_the_run(chamber, sig):
+    config, session, backdoor, runs = chamber
+    proc = _start(config, session, runs)
+    _wait_turning(backdoor, proc)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 128 + sig, err
+    assert not backdoor.call("turntable")["moving"]
+    assert f"{signal.Signals(sig).name}: run aborted, turntable stopped" in err
+    assert "Traceback" not in err
+    run = _the_run(runs)
+    assert run["finished"] and run["summary"]["ended"] == signal.Signals(sig).name
+    assert any(e.get("event") == "run ended" for e in run["streams"]["events"])
+    assert backdoor.call("state")["queue_len"] == 0, "pending timed latches cancelled"
+
+
+def test_kill_9_mid_run_the_drive_stops_itself_and_the_run_stays_readable(chamber):
+    config, session, backdoor, runs = chamber
+    proc = _start(config, session, runs)
+    _wait_turning(backdoor, proc)
+    time.sleep(0.6)  # some positions and steps flushed to disk
+    proc.kill()
+    proc.wait(timeout=10)
+    assert _stopped_within(backdoor, 3.0), "the drive's heartbeat consumer stopped it"
+    assert backdoor.call("drive")["error_code"] == 0x8130
+    run = _the_run(runs)
+    assert not run["finished"], "no summary: an unfinished run, and it says so"
+    assert run["streams"]["position"], "the positions up to the last flush are readable"
+    out = subprocess.run([sys.executable, "-m", "rishw", "runs", "show", run["path"]], capture_output=True, text=True)
+    assert out.returncode == 0 and "UNFINISHED" in out.stdout
+
+
+@pytest.mark.parametrize("fault", ["ris_unplugged", "powermeter_dropped", "drive_fault"])
+def test_an_instrument_fault_mid_run_ends_it_with_the_table_stopped(chamber, fault):
+    config, session, backdoor, runs = chamber
+    proc = _start(config, session, runs)
+    _wait_turning(backdoor, proc)
+    if fault == "ris_unplugged":
+        backdoor.call("unplug")
+    elif fault == "powermeter_dropped":
+        backdoor.call("powermeter_disconnect")
+    else:
+        backdoor.call("turntable_fault", reason="injected drive fault")
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2, err
+    assert "Traceback" not in err
+    assert not backdoor.call("turntable")["moving"]
+    run = _the_run(runs)
+    assert run["finished"] and run["summary"]["ended"].startswith("fault: "), run["summary"]["ended"]
+
+
+def test_lost_can_frames_mid_run_end_cleanly(chamber):
+    config, session, backdoor, runs = chamber
+    proc = _start(config, session, runs)
+    _wait_turning(backdoor, proc)
+    backdoor.call("can_faults", drop_to_host=20)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode in (0, 2), err
+    assert "Traceback" not in err
+    assert not backdoor.call("turntable")["moving"]
+    assert _the_run(runs)["finished"]
