@@ -7,6 +7,9 @@ import math
 import time
 
 
+NUDGE_MAX = 10_000
+
+
 class DeviceClock:
     def __init__(self, offset_us: float = 0.0, drift_ppm: float = 0.0) -> None:
         self.drift_ppm = float(drift_ppm)
@@ -29,8 +32,12 @@ class DeviceClock:
         """The first host instant at which the device clock reads device_us (the float inverse can
         be a nanosecond off either way, so it is nudged until device_us reads exactly right)."""
         host_ns = math.ceil(self.epoch_ns + (device_us - self.offset_us) * 1000.0 / self.rate)
-        while self.device_us(host_ns) < device_us:
+        for _ in range(NUDGE_MAX):  # bounded: far in the future (t_us = 2**63) a float cannot tell 1 ns apart
+            if self.device_us(host_ns) >= device_us:
+                break
             host_ns += 1
-        while self.device_us(host_ns - 1) >= device_us:
+        for _ in range(NUDGE_MAX):
+            if self.device_us(host_ns - 1) < device_us:
+                break
             host_ns -= 1
         return host_ns

@@ -118,8 +118,8 @@ class HostTimedSteps(TimedSteps):
             for raw in lines:
                 msg = json.loads(raw)
                 step = self.steps[msg["k"]]
-                step.write_ns = msg["write_ns"]
-                step.late = step.late or step.write_ns > step.planned_ns
+                step.write_ns, step.write_late_ns = msg["write_ns"], msg["late_ns"]
+                step.late = step.late or msg["late_ns"] > 0
                 self.written[step.seq] = step
         for seq, reply in self.ris.poll_replies(self.written).items():
             step = self.written.pop(seq)

@@ -23,11 +23,12 @@ def sections_of(cfg) -> dict[str, dict]:
 def sections_from_endpoints(ep: dict, turntable: str = "can") -> dict[str, dict]:
     """The chamber config of an emulated chamber's endpoints (its backdoor is not a config)."""
     can = ep["turntable_can"]
-    # the CAN adapter by its socket:// endpoint: the pty hop is a kworker that a busy host delays (docs/architecture.md)
+    # socket:// endpoints (the emulated UART still paces at its baud): the ptys' delivery is a kernel
+    # worker that a busy host delays by up to hundreds of ms, which no real link does (docs/architecture.md)
     tt = ({"kind": "can", "interface": can["interface"], "channel": can["channel_tcp"], "bitrate": can["bitrate"],
            "node_id": can["node_id"], "counts_per_deg": can["counts_per_deg"]} if turntable == "can"
           else {"kind": "serial", "port": ep["turntable_serial"]})
-    return {"ris": {"port": ep["ris"], "baud": ep["ris_baud"], "processing_delay_s": ep["ris_processing_delay_s"]},
+    return {"ris": {"port": ep["ris_tcp"], "baud": ep["ris_baud"], "processing_delay_s": ep["ris_processing_delay_s"]},
             "turntable": tt,
             "powermeter": {"resource": ep["powermeter"]}}
 

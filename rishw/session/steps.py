@@ -21,6 +21,7 @@ class StepRecord:
     scheduled_us: int | None = None  # the same, in the device's clock
     seq: int | None = None
     write_ns: int | None = None  # host timing: when the frame was written
+    write_late_ns: int | None = None  # and how late against its write deadline (the instant less the lead)
     latched_us: int | None = None  # LATCHED: the device's own latch instant
     latched_ns: int | None = None  # that, in host time through the clock fit
     angle_at_switch_deg: float | None = None  # from the position stream, at latched_ns
@@ -31,13 +32,13 @@ class StepRecord:
     def to_json(self) -> dict:
         data = {k: v for k, v in asdict(self).items() if k != "rows"}
         data["rows"] = sorted(int(m) for m in self.rows)
-        if self.latched_ns is not None and self.planned_ns is not None:
-            # the latch (LATCHED, in host time) against the instant the stream last predicted
-            data["latch_error_us"] = (self.latched_ns - self.planned_ns) / 1e3
+        if self.latched_ns is not None and self.scheduled_ns is not None:
+            # the latch (LATCHED or the ACK, in host time) against the instant booked or handed over
+            data["latch_error_us"] = (self.latched_ns - self.scheduled_ns) / 1e3
         if self.angle_at_switch_deg is not None:
             data["angle_error_deg"] = self.angle_at_switch_deg - self.angle_deg
-        if self.write_ns is not None and self.planned_ns is not None:
-            data["lateness_us"] = (self.write_ns - self.planned_ns) / 1e3
+        if self.write_late_ns is not None:
+            data["lateness_us"] = self.write_late_ns / 1e3
         return data
 
 
