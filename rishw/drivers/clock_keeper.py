@@ -61,10 +61,11 @@ class ClockKeeper:
                 with self.port_lock:
                     self.ris.sync_clock(1)
                 self.error = None
-            except RisError as exc:
+            except Exception as exc:  # noqa: BLE001 - a lost port too: reported once, retried, never a dead thread
+                text = str(exc) if isinstance(exc, RisError) else f"{type(exc).__name__}: {exc}"
                 if self.error is None:
-                    log.warning("ris clock exchange failed; retrying", error=str(exc))
-                self.error = str(exc)
+                    log.warning("ris clock exchange failed; retrying", error=text)
+                self.error = text
             next_at = max(next_at + self.period_s, time.monotonic())
             self._stop.wait(max(0.0, next_at - time.monotonic()))
 
