@@ -59,19 +59,26 @@ class OneWriterNetwork(canopen.Network):
         """Every thread sends its own frames again; those already handed over are sent now."""
         with self._handoff:
             self._writer = None
-        self.write_until(0)
+        while True:
+            try:
+                self._send(self._outbox.get_nowait())
+            except queue.Empty:
+                return
 
     def write_until(self, deadline_ns: int) -> None:
         """Send the frames handed over, as they come, until CLOCK_MONOTONIC reaches deadline_ns
-        (the writer's sleep between its own frames); then return, with none left waiting."""
-        while True:
-            left_s = (deadline_ns - time.monotonic_ns()) / 1e9
+        (the writer's sleep between its own frames). At the deadline it returns even if more
+        are waiting: a stream of SDOs must not hold back SYNC and the heartbeat."""
+        while (left_s := (deadline_ns - time.monotonic_ns()) / 1e9) > 0:
             try:
-                frame = self._outbox.get(timeout=left_s) if left_s > 0 else self._outbox.get_nowait()
+                frame = self._outbox.get(timeout=left_s)
             except queue.Empty:
                 return
-            try:
-                super().send_message(frame.can_id, frame.data, frame.remote)
-            except Exception as exc:  # noqa: BLE001 - handed back to the thread that sent it
-                frame.error = exc
-            frame.done.set()
+            self._send(frame)
+
+    def _send(self, frame: _Frame) -> None:
+        try:
+            super().send_message(frame.can_id, frame.data, frame.remote)
+        except Exception as exc:  # noqa: BLE001 - handed back to the thread that sent it
+            frame.error = exc
+        frame.done.set()
