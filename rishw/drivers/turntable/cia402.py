@@ -28,7 +28,6 @@ import canopen
 from rishw import cia402 as p
 from rishw.priority import raise_thread_priority
 from rishw.drivers.turntable.base import PositionSample, Turntable, TurntableError, TurntableFault, TurntableStatus
-from rishw.drivers.turntable.can_writer import OneWriterNetwork
 
 HOST_NODE_ID = 0x7F
 NMT_OPERATIONAL, NMT_BOOT_UP = 0x05, 0x00
@@ -123,7 +122,7 @@ class Cia402Turntable(Turntable):
 
     # ------------------------------------------------------------------ set-up
     def open(self) -> None:
-        self.network = OneWriterNetwork()
+        self.network = canopen.Network()
         try:
             self.network.connect(interface=self.interface, channel=self.channel, bitrate=self.bitrate,
                                  **self.bus_kwargs)
@@ -321,13 +320,13 @@ class Cia402Turntable(Turntable):
         network = self.network
         self.cyclic_priority = raise_thread_priority(fifo=20, why="CiA 402 SYNC and host heartbeat")
         sync_ns, beat_ns = int(self.sync_period_s * 1e9), self.heartbeat_ms * 1_000_000
-        network.become_writer()  # every frame from here: no lock shared with a thread of lower priority
-        try:
-            self._cycle(network, sync_ns, beat_ns)
-        finally:
-            network.stop_writing()
-
-    def _cycle(self, network: OneWriterNetwork, sync_ns: int, beat_ns: int) -> None:
+        # straight to the bus, not through canopen's send lock: an SDO caller of normal priority
+        # preempted while holding it kept this thread waiting up to 381 ms on a busy host. A
+        # python-can bus writes a frame in one system call, so frames of two threads never mix.
+        bus = network.bus
+        heartbeat = can.Message(arbitration_id=0x700 + HOST_NODE_ID, data=bytes([NMT_OPERATIONAL]),
+                                is_extended_id=False)
+        sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
         next_sync = next_beat = time.monotonic_ns()
         while self._running:
             now = time.monotonic_ns()
@@ -335,18 +334,18 @@ class Cia402Turntable(Turntable):
                 if now >= next_beat:
                     self.heartbeat_max_late_ns = max(self.heartbeat_max_late_ns, now - next_beat)
                     if self._heartbeat_on:
-                        network.send_message(0x700 + HOST_NODE_ID, bytes([NMT_OPERATIONAL]))
+                        bus.send(heartbeat)
                     next_beat = max(next_beat + beat_ns, now)  # late: no burst of beats
                 if now >= next_sync:
                     if self._sync_on:
                         self._sync_index += 1
                         self._syncs.append((self._sync_index, time.monotonic_ns()))
-                        network.send_message(0x80, b"")
+                        bus.send(sync)
                     next_sync = max(next_sync + sync_ns, now)
             except Exception as exc:  # noqa: BLE001 - the adapter is gone: say so once, keep the schedule
                 self._link_lost(f"CAN send failed ({type(exc).__name__}: {exc})")
                 time.sleep(0.1)
-            network.write_until(min(next_sync, next_beat))  # the SDO and NMT frames of other threads meanwhile
+            time.sleep(max(0.0, (min(next_sync, next_beat) - time.monotonic_ns()) / 1e9))
 
     def _watch(self) -> None:
         """The drive's heartbeat: missing for drive_timeout_ms means the drive or the bus is gone;
