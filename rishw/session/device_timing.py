@@ -16,13 +16,14 @@ import time
 
 import structlog
 
-from rishw.drivers.ris import RisError
+import firmware_protocol as fp
+from rishw.drivers.ris import RisError, RisNakError
 from rishw.session.angle_fit import AngleFit
 
 log = structlog.get_logger("rishw.session")
 
 HORIZON_S = 0.3  # book a step this long before its instant: fresh predictions, a short queue
-MIN_LEAD_S = 0.01  # the soonest a booking can be for (the frame's way to the device)
+MIN_LEAD_S = 0.03  # the soonest a booking can be for (the frame's way there, a retransmission)
 RESCHEDULE_US = 300.0  # a prediction that moved more than this rebooks what is pending
 LOOP_S = 0.002
 
@@ -106,10 +107,19 @@ class DeviceTimedSteps(TimedSteps):
             if booked >= queue_room:
                 break  # in order: a later step never goes before an earlier one
             at_ns = max(step.planned_ns, time.monotonic_ns() + int(MIN_LEAD_S * 1e9))
-            step.late = step.late or at_ns > step.planned_ns
-            t_us = int(round(fit.device_us(at_ns)))
             with self.lock:
-                seq = self.ris.schedule(t_us, step.rows).seq
+                try:
+                    seq = self.ris.schedule(int(round(fit.device_us(at_ns))), step.rows).seq
+                except RisNakError as exc:
+                    if exc.code != fp.NakCode.TIME_PAST:
+                        raise
+                    # the request reached the device after its instant (a retransmission, a stall):
+                    # booked again, further ahead, and counted late; never dropped
+                    at_ns = time.monotonic_ns() + int(3 * MIN_LEAD_S * 1e9)
+                    seq = self.ris.schedule(int(round(fit.device_us(at_ns))), step.rows).seq
+                    log.warning("step booked too late for the device; booked again", step=step.index)
+            t_us = int(round(fit.device_us(at_ns)))
+            step.late = step.late or at_ns > step.planned_ns
             step.seq, step.scheduled_ns, step.scheduled_us = seq, at_ns, t_us
             self.by_seq[seq] = step
             booked += 1
