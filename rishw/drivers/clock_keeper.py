@@ -59,7 +59,7 @@ class ClockKeeper:
         while not self._stop.is_set():
             try:
                 with self.port_lock:
-                    self.ris.sync_clock(1)
+                    self.ris.sync_clock(1 if len(self.ris.clock_history.samples) >= 2 else 2)  # a fit needs two
                 self.error = None
             except Exception as exc:  # noqa: BLE001 - a lost port too: reported once, retried, never a dead thread
                 text = str(exc) if isinstance(exc, RisError) else f"{type(exc).__name__}: {exc}"

@@ -80,7 +80,12 @@ def summarize(spec, steps: list[dict], samples: dict, lost_samples: int, ended: 
     level_db = samples["level_db"]
     sim = samples["sim_db"]
     both = np.isfinite(level_db) & np.isfinite(sim)
-    worst = int(np.nanargmin(level_db)) if len(level_db) else None
+    # the worst level and the collapses over the move itself (from_deg .. to_deg), as `rishw
+    # simulate` reports them: not the run-up, where the start table points ahead of the terminal
+    angle = samples["angle_deg"]
+    in_move = np.isfinite(angle) & (angle >= spec.from_deg) & (angle <= spec.to_deg)
+    masked = np.where(in_move, level_db, np.nan)
+    worst = int(np.nanargmin(masked)) if in_move.any() else None
     return {
         "plan": spec.plan, "sync": spec.sync, "timing": spec.timing,
         "steps": len(steps), "steps_latched": sum(1 for s in steps if s.get("latched_us") is not None),
@@ -93,7 +98,7 @@ def summarize(spec, steps: list[dict], samples: dict, lost_samples: int, ended: 
         "worst_level_dbm": float(samples["dbm"][worst]) if worst is not None else None,
         "worst_level_db": float(level_db[worst]) if worst is not None else None,
         "median_abs_error_db": float(np.median(np.abs(level_db[both] - sim[both]))) if both.any() else None,
-        "collapse_events": collapse_events(level_db, sim),
+        "collapse_events": collapse_events(level_db[in_move], sim[in_move]),
         "ended": ended,
     }
 
