@@ -51,9 +51,11 @@ def stats(values) -> str:
     return f"p50 {np.percentile(v, 50):9.1f}  p99 {np.percentile(v, 99):9.1f}  max {v.max():9.1f}"
 
 
-def judged(name: str, backdoor, before: int, source: str, planned_ns, theta, write_late_us=None) -> dict:
-    latches = [e for e in backdoor.call("latches", since=before)["latches"] if e["source"] == source]
-    latches = latches[:len(planned_ns)]
+def judged(name: str, backdoor, before: int, source: str, planned_ns, theta, write_late_us=None, seqs=None) -> dict:
+    """The true latches of the steps (by seq where known: not the start table's write)."""
+    latches = [e for e in backdoor.call("latches", since=before)["latches"] if e["source"] == source
+               and (seqs is None or e["seq"] in seqs)]
+    latches = latches[-len(planned_ns):]
     true_ns = np.array([e["host_ns"] for e in latches])
     n = len(true_ns)
     angles = backdoor.call("angles", times_ns=true_ns.tolist())["angles_deg"]
@@ -131,7 +133,8 @@ def main() -> None:
                 late = [s["lateness_us"] for s in steps if s.get("lateness_us") is not None] if timing == "host" else None
                 results[timing] = judged(f"{timing} timing", backdoor, before,
                                          "schedule" if timing == "device" else "write_rows",
-                                         [s["planned_ns"] for s in steps], [s["angle_deg"] for s in steps], late)
+                                         [s["scheduled_ns"] for s in steps], [s["angle_deg"] for s in steps], late,
+                                         {s["seq"] for s in steps})
                 print(f"    level readings lost {result.summary['lost_samples']} of {result.summary['samples']}; "
                       f"ended {result.summary['ended']}")
             results["naive"] = naive_baseline(inst, backdoor, plan, spec)
