@@ -27,7 +27,7 @@ def test_status_is_read_only(endpoints, capsys):
 
 def test_can_status_move_jog(endpoints, capsys):
     can = endpoints["turntable_can"]
-    base = ["turntable", "--can", can["channel"], "--node-id", str(can["node_id"])]
+    base = ["turntable", "--can", can["channel_tcp"], "--node-id", str(can["node_id"])]  # see test_turntable_hil
     assert main(base + ["status", "--json"]) == 0
     status = json.loads(capsys.readouterr().out)
     assert status["moving"] is False and status["fault"] is None

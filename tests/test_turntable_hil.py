@@ -27,7 +27,10 @@ def chamber():
             yield endpoints, backdoor
 
 
-def can_turntable(endpoints, channel_key="channel", **kwargs):
+def can_turntable(endpoints, channel_key="channel_tcp", **kwargs):
+    """By the adapter's socket endpoint: the emulator's pty is delivered by a kernel worker that a
+    busy host delays by hundreds of ms (false heartbeat trips, docs/turntable.md); one test below
+    goes over the pty, as a USB adapter's serial port."""
     can = endpoints["turntable_can"]
     return Cia402Turntable(can[channel_key], bitrate=can["bitrate"], node_id=can["node_id"],
                            counts_per_deg=can["counts_per_deg"], **kwargs)
@@ -76,7 +79,7 @@ def check_move_against_model(tt, start_deg: float, stop_deg: float, speed: float
 
 def test_cia402_operation_enabled_and_move(chamber):
     endpoints, backdoor = chamber
-    with can_turntable(endpoints) as tt:
+    with can_turntable(endpoints, "channel") as tt:
         assert tt.status().state == "OPERATION ENABLED"
         assert backdoor.call("drive")["state"] == "OPERATION ENABLED"
         samples = check_move_against_model(tt, 0.0, 10.0, 10.0, tolerance_deg=0.1)
@@ -151,7 +154,7 @@ def test_killed_host_stops_the_drive_within_its_consumer_time(chamber, lose_link
     an enabled drive is supervised: a SIGKILL of the host stops it within 0.5 s."""
     endpoints, backdoor = chamber
     can = endpoints["turntable_can"]
-    host = subprocess.Popen([sys.executable, "-c", HOST, can["channel"], str(can["node_id"]), str(can["counts_per_deg"]),
+    host = subprocess.Popen([sys.executable, "-c", HOST, can["channel_tcp"], str(can["node_id"]), str(can["counts_per_deg"]),
                              endpoints["backdoor"], "1" if lose_link else "0"],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
@@ -242,7 +245,7 @@ def test_a_plain_canopen_master_drives_it(chamber):
     endpoints, backdoor = chamber
     can = endpoints["turntable_can"]
     network = canopen.Network()
-    network.connect(interface="slcan", channel=can["channel"], bitrate=can["bitrate"], sleep_after_open=0)
+    network.connect(interface="slcan", channel=can["channel_tcp"], bitrate=can["bitrate"], sleep_after_open=0)
     try:
         node = network.add_node(can["node_id"], canopen.ObjectDictionary())
         node.sdo.RESPONSE_TIMEOUT = 1.0
@@ -270,7 +273,7 @@ def test_cia402_zeroing_and_gear_ratio(chamber):
     endpoints, backdoor = chamber
     can = endpoints["turntable_can"]
     # the same drive described as a 100-count-per-degree motor encoder behind a 100:1 gear
-    with Cia402Turntable(can["channel"], node_id=can["node_id"], counts_per_deg=can["counts_per_deg"] / 100,
+    with Cia402Turntable(can["channel_tcp"], node_id=can["node_id"], counts_per_deg=can["counts_per_deg"] / 100,
                          gear_ratio=100) as tt:
         tt.move_to(3.0, 10.0)
         tt.wait_until_stopped(5)

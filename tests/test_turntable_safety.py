@@ -30,11 +30,12 @@ def chamber():
 
 def can_turntable(endpoints, **kwargs):
     can = endpoints["turntable_can"]
-    return Cia402Turntable(can["channel"], node_id=can["node_id"], counts_per_deg=can["counts_per_deg"], **kwargs)
+    # the socket endpoint: the pty's kernel worker is delayed by a busy host (docs/turntable.md)
+    return Cia402Turntable(can["channel_tcp"], node_id=can["node_id"], counts_per_deg=can["counts_per_deg"], **kwargs)
 
 
 def can_cli(endpoints):
-    return ["turntable", "--can", endpoints["turntable_can"]["channel"]]  # node id 1: the emulator's default too
+    return ["turntable", "--can", endpoints["turntable_can"]["channel_tcp"]]  # node id 1: the emulator's default too
 
 
 def wait_until(predicate, timeout: float, what: str):
