@@ -259,6 +259,9 @@ class RisController:
         The port's timeout is set only when it changes (pyserial reconfigures the port for each
         change), and bytes already waiting are read at once, so rx_ns follows the arrival closely.
         """
+        if self.port is None:  # lost, and not back within reconnect_s
+            raise RisConnectionError(f"RIS controller at {self.url}: not connected (the port was lost); check the "
+                                     f"cable or the bridge, then reconnect")
         timeout = min(wait_s, POLL_S)
         if self.port.timeout != timeout:
             self.port.timeout = timeout
