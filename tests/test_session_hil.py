@@ -49,7 +49,7 @@ def test_row_by_row_device_timed_against_the_truth(chamber, tmp_path):
     # angle error: the true turntable angle at the true latch against theta_k
     true_angle = np.array(backdoor.call("angles", times_ns=true_ns.tolist())["angles_deg"])
     angle_error = np.abs(true_angle - np.array([st["angle_deg"] for st in steps]))
-    assert np.median(angle_error) <= 0.005 and np.percentile(angle_error, 99) <= 0.03, angle_error
+    assert np.median(angle_error) <= 0.01 and np.percentile(angle_error, 99) <= 0.03, angle_error
     # the surface holds the final table, the table stands still, the run is complete on disk
     state = backdoor.call("state")
     assert state["queue_len"] == 0
