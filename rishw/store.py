@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import threading
-import time
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -153,10 +152,3 @@ def write_hdf5(path: Path, run: dict) -> Path:
                 h5.attrs[name] = json.dumps(run[name], default=_jsonable)
     return out
 
-
-def now_utc() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
-
-
-def wall_and_monotonic() -> dict:
-    return {"utc": now_utc(), "monotonic_ns": time.monotonic_ns()}

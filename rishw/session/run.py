@@ -34,7 +34,7 @@ from rishw.session.host_timing import HostTimedSteps
 from rishw.session.instruments import Instruments
 from rishw.session.spec import SessionSpec
 from rishw.session.steps import StepRecord, step_records
-from rishw.store import RunWriter, read_stream, write_hdf5
+from rishw.store import RunWriter, read_run, read_stream, write_hdf5
 
 log = structlog.get_logger("rishw.session")
 
@@ -59,8 +59,6 @@ class Run:
         self.chamber = chamber or {}
         self.progress = progress or (lambda **_: None)
         self.steps: list[StepRecord] = []
-        self.level_dbm: float | None = None
-        self.active_step = -1
         self._acq_stop = threading.Event()
         self._acq = None
         self._acq_error: Exception | None = None
@@ -200,7 +198,6 @@ class Run:
         return on_position
 
     def on_latched(self, step: StepRecord) -> None:
-        self.active_step = step.index
         self.writer.append("steps", step.to_json())
         self.progress(step=step.index)
 
@@ -210,8 +207,7 @@ class Run:
 
         def on_burst(values) -> None:
             if len(values):
-                self.level_dbm = float(values[-1])
-                self.progress(level_dbm=self.level_dbm)
+                self.progress(level_dbm=float(values[-1]))
         try:
             self._acq_result = self.inst.powermeter.acquire(longest, BURST, on_burst, self._acq_stop)
         except Exception as exc:  # noqa: BLE001 - reported by the run's thread
@@ -247,7 +243,7 @@ class Run:
             logs.remove_sink(sink)
             self.writer.close()
         try:
-            write_hdf5(self.writer.path, _everything(self.writer.path))
+            write_hdf5(self.writer.path, read_run(self.writer.path))
         except Exception as exc:  # noqa: BLE001 - the JSON files hold everything already
             log.error("run.h5 not written", error=str(exc))
         return RunResult(self.writer.path, summary)
@@ -311,11 +307,6 @@ class Run:
 def read_stream_now(writer: RunWriter, stream: str) -> list[dict]:
     writer.flush()
     return read_stream(writer.path, stream)
-
-
-def _everything(path: Path) -> dict:
-    from rishw.store import read_run
-    return read_run(path)
 
 
 def _dead_time_ms(t_ns: np.ndarray, period_s: float) -> float:
