@@ -3,13 +3,14 @@
     runs/<UTC time>-<name>/
         session.toml  chamber.json  metadata.json      what was asked, with what, on what
         events.jsonl                                   the event log (structlog, JSON lines)
-        steps.jsonl  samples.jsonl  position.jsonl     the streams, one JSON object a line
-        summary.json  level.png  run.h5                written at the end
+        steps.jsonl  position.jsonl  readings.jsonl    the streams, one JSON object a line
+        samples.jsonl  summary.json  level.png  run.h5 written at the end
 
 Streams are appended and flushed at least every FLUSH_S (JSON Lines, as bluesky's
 JSONLinesWriter: a kill -9 leaves every line up to the last flush readable). A run without
-summary.json is unfinished; `read_run` says so. HDF5 (h5py) holds everything at the end, for
-MATLAB or pandas.
+summary.json is unfinished; `read_run` says so and rebuilds its samples from the power meter's
+bursts (readings.jsonl), the positions and the steps written so far. HDF5 (h5py) holds
+everything at the end, for MATLAB or pandas.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import numpy as np
 
 from rishw.errors import ConfigError, RishwError, os_error_text
 
-STREAMS = ("events", "steps", "samples", "position")
+STREAMS = ("events", "steps", "samples", "position", "readings")
 FLUSH_S = 0.25
 
 
@@ -117,6 +118,12 @@ def read_run(path: Path) -> dict:
         file = path / f"{name}.json"
         run[name] = json.loads(file.read_text()) if file.exists() else None
     run["finished"] = run["summary"] is not None
+    streams = run["streams"]
+    run["samples_rebuilt"] = not run["finished"] and not streams["samples"] and bool(streams["readings"])
+    if run["samples_rebuilt"]:
+        from rishw.session.analysis import samples_from_readings
+
+        streams["samples"] = samples_from_readings(streams["readings"], streams["position"], streams["steps"])
     return run
 
 

@@ -92,6 +92,11 @@ def test_kill_9_mid_run_the_drive_stops_itself_and_the_run_stays_readable(chambe
     run = _the_run(runs)
     assert not run["finished"], "no summary: an unfinished run, and it says so"
     assert run["streams"]["position"], "the positions up to the last flush are readable"
+    samples = run["streams"]["samples"]
+    assert run["samples_rebuilt"] and samples, "the levels up to the last flush, rebuilt from the bursts"
+    assert all(a["t_ns"] < b["t_ns"] for a, b in zip(samples, samples[1:]))
+    angles = [s["angle_deg"] for s in samples if s["angle_deg"] is not None]
+    assert angles and max(angles) - min(angles) > 0.5, "dated, and placed on the turn by the positions"
     out = subprocess.run([sys.executable, "-m", "rishw", "runs", "show", run["path"]], capture_output=True, text=True)
     assert out.returncode == 0 and "UNFINISHED" in out.stdout
 

@@ -12,6 +12,7 @@ from emulator_process import emulator
 from rishw import config
 from rishw.emulators.backdoor import BackdoorClient
 from rishw.session import SessionSpec, connect, run, sections_from_endpoints
+from rishw.session.analysis import samples_from_readings
 from rishw.store import read_run
 
 HISTORY_S = 20.0  # the default: waited for once, the clock keeper runs on for the module's runs
@@ -60,6 +61,11 @@ def test_row_by_row_device_timed_against_the_truth(chamber, tmp_path):
     assert s["median_abs_error_db"] <= 1.0
     on_disk = read_run(result.path)
     assert on_disk["finished"] and len(on_disk["streams"]["samples"]) == s["samples"]
+    # the bursts written as they came rebuild the samples exactly (what a killed run is left with)
+    streams = on_disk["streams"]
+    rebuilt = samples_from_readings(streams["readings"], streams["position"], streams["steps"])
+    assert [(r["t_ns"], r["dbm"], r["step"]) for r in rebuilt] == [(r["t_ns"], r["dbm"], r["step"])
+                                                                  for r in streams["samples"]]
     assert (result.path / "run.h5").exists() and (result.path / "level.png").exists()
     assert any(e.get("event") == "run ended" and e.get("ended") == "done" for e in on_disk["streams"]["events"])
     assert json.loads((result.path / "metadata.json").read_text())["instruments"]["powermeter"]

@@ -148,6 +148,7 @@ def cmd_runs(args) -> int:
             ended = [e for e in run["streams"]["events"] if e.get("event") == "run ended"]
             print(f"{run['path']}: UNFINISHED (no summary.json: the run was killed or is still going); "
                   f"readable: " + ", ".join(f"{n} {k}" for k, n in streams.items())
+                  + (" (samples rebuilt from the power meter's bursts)" if run["samples_rebuilt"] else "")
                   + (f"; ended: {ended[-1].get('ended')}" if ended else ""))
         return 0
     samples = run["streams"]["samples"]

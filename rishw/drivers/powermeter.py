@@ -208,7 +208,8 @@ class PowerMeter:
 
     def acquire(self, duration_s: float, burst: int = 200, on_burst=None, stop=None) -> Acquisition:
         """Buffered readings for duration_s (or until the threading.Event `stop` is set), the meter
-        never idle between bursts; on_burst(dbm values) after each burst, for a live display."""
+        never idle between bursts; on_burst(dbm values, bound_ns, period_s) after each burst, for a
+        live display and for a run file that keeps every burst as it comes (`burst_times`)."""
         self.configure_burst(burst)
         if not self.one_way_s:
             self.measure_link()
@@ -222,24 +223,17 @@ class PowerMeter:
         while True:
             last = time.monotonic_ns() + span_ns >= end or (stop is not None and stop.is_set())
             values.append(self._values("FETC?" if last else "FETC?;:INIT"))
-            if on_burst is not None:
-                on_burst(values[-1])
             arrived = time.monotonic_ns() - ow_ns
             # The answer leaves when the burst is complete (its arrival bounds the end from above),
             # and the next burst was armed before that answer left (so its end is bounded by this
             # arrival plus one span): the smaller bound survives a late-noticed answer.
-            bounds.append(min(arrived, bound))
+            bounds.append(int(min(arrived, bound)))
             bound = arrived + span_ns
+            if on_burst is not None:
+                on_burst(values[-1], bounds[-1], period)
             if last:
                 break
-        # A burst ends at least a span before the next one does, so a bound on a later burst's end,
-        # less the spans between, bounds this one's too: from the last burst back, the tightest
-        # survives any run of late answers, and the bursts stay at least a span apart.
-        ends = bounds[:]
-        for k in range(len(ends) - 2, -1, -1):
-            ends[k] = min(ends[k], ends[k + 1] - span_ns)
-        times = [e - ((len(v) - 1 - np.arange(len(v))) + 0.5) * period * 1e9 for e, v in zip(ends, values)]
-        t = np.concatenate(times).astype(np.int64)
+        t = burst_times(bounds, [len(v) for v in values], period, burst)
         rate = len(t) / ((t[-1] - t[0]) / 1e9 + period)
         lost = sum(max(0, burst - len(v)) for v in values)
         return Acquisition(t, np.concatenate(values), period, rate, self.rtt_spread_s / 2, lost)
@@ -248,3 +242,17 @@ class PowerMeter:
         if self.count != burst:
             self.send(f"TRIG:COUN {burst}")
             self.count = burst
+
+
+def burst_times(bounds: list[int], counts: list[int], period_s: float, burst: int) -> np.ndarray:
+    """The instant of each reading (the middle of its aperture) from each burst's bound on its end.
+
+    A burst ends at least a span before the next one does, so a bound on a later burst's end,
+    less the spans between, bounds this one's too: from the last burst back, the tightest
+    survives any run of late answers, and the bursts stay at least a span apart."""
+    span_ns = burst * period_s * 1e9
+    ends = [float(b) for b in bounds]
+    for k in range(len(ends) - 2, -1, -1):
+        ends[k] = min(ends[k], ends[k + 1] - span_ns)
+    times = [e - ((n - 1 - np.arange(n)) + 0.5) * period_s * 1e9 for e, n in zip(ends, counts)]
+    return np.concatenate(times).astype(np.int64) if times else np.zeros(0, dtype=np.int64)

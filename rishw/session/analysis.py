@@ -58,6 +58,22 @@ def active_steps(t_ns: np.ndarray, steps: list[dict]) -> np.ndarray:
     return np.where(k >= 0, index[np.maximum(k, 0)], -1)
 
 
+def samples_from_readings(readings: list[dict], position: list[dict], steps: list[dict]) -> list[dict]:
+    """The samples of a run that never finished, rebuilt from its bursts as they were written:
+    the instants as the acquisition dates them, the angle and the active step from the streams."""
+    from rishw.drivers.powermeter import burst_times
+
+    if not readings:
+        return []
+    t_ns = burst_times([r["bound_ns"] for r in readings], [len(r["dbm"]) for r in readings],
+                       readings[0]["period_s"], readings[0]["burst"])
+    dbm = [v for r in readings for v in r["dbm"]]
+    angle = angles_at(t_ns, position)
+    active = active_steps(t_ns, steps)
+    return [{"t_ns": int(t), "dbm": float(d), "angle_deg": float(a) if np.isfinite(a) else None, "step": int(k),
+             "sim_dbm": None} for t, d, a, k in zip(t_ns, dbm, angle, active)]
+
+
 def simulated_db(surface, tables: np.ndarray, step_tables: list[int], active: np.ndarray,
                  angle_deg: np.ndarray, terminal_offset_deg: float = 0.0) -> np.ndarray:
     """tables: plan.tables(); step_tables[k]: the plan step of run step k; level relative to broadside."""

@@ -205,7 +205,10 @@ class Run:
         spec = self.spec
         longest = (spec.preroll_deg + spec.to_deg - spec.from_deg + spec.postroll_deg) / spec.speed_deg_s + 10.0
 
-        def on_burst(values) -> None:
+        def on_burst(values, bound_ns: int, period_s: float) -> None:
+            # every burst on disk as it comes: a killed run's samples are rebuilt from these
+            self.writer.append("readings", {"bound_ns": bound_ns, "period_s": period_s, "burst": BURST,
+                                            "dbm": values})
             if len(values):
                 self.progress(level_dbm=float(values[-1]))
         try:
