@@ -146,7 +146,8 @@ class Chamber:
 
         def latches(since: int = 0) -> dict:
             with self.world.lock:
-                return {"latches": self.world.latches[since:], "count": len(self.world.latches)}
+                latches, count = self.world.latches_since(since)
+                return {"latches": latches, "count": count}
 
         def clock() -> dict:
             return ris.call(lambda: {"offset_us": self.clock.offset_us, "drift_ppm": self.clock.drift_ppm,

@@ -28,7 +28,9 @@ from rishw.emulators.world import World
 BASE_PERIOD_S = {"NORMal": 0.05, "DOUBle": 0.025}
 FREQ_UNITS = {"HZ": 1.0, "KHZ": 1e3, "MHZ": 1e6, "GHZ": 1e9}
 TIME_UNITS = {"S": 1.0, "MS": 1e-3, "US": 1e-6, "NS": 1e-9}
-SUBSAMPLE_S = 0.25e-3
+SUBSAMPLE_S = 0.25e-3  # the steady level's grid in a reading's aperture ...
+COARSE_POINTS = 64  # ... of at most this many points (an averaged NORM reading lasts seconds)
+FINE_S = 5e-6  # where a switch disturbs the surface: ten points across a 50 us diode transition
 ERROR_QUEUE = 30
 
 
@@ -302,13 +304,23 @@ class PowerMeter:
 
     # ------------------------------------------------------------------ readings
     def readings_dbm(self, start_ns: int, count: int, period_s: float) -> np.ndarray:
-        """Mean power over each aperture, from the World, with noise and the noise floor."""
-        k = max(1, min(16, int(round(period_s / SUBSAMPLE_S))))
-        offsets = (np.arange(k) + 0.5) / k * period_s
-        times = start_ns + ((np.arange(count)[:, None] * period_s + offsets[None, :]) * 1e9).astype(np.int64)
-        level = self.world.levels_db(times.ravel()).reshape(count, k)
-        mw = 10 ** ((level + self.world.link.offset_db(self.world.surface)) / 10)
-        mw = mw.mean(axis=1) + 10 ** (self.floor_dbm / 10) * np.abs(1 + 0.1 * self.rng.standard_normal(count))
+        """Mean power over each aperture, from the World, with noise and the noise floor.
+
+        The mean is a trapezoid integral over the aperture's bounds, a grid of COARSE_POINTS at
+        most (the steady level only follows the turn) and, where a switch disturbs the surface,
+        a FINE_S grid: a 50 us diode transition or a 3 ms rail collapse is measured as long as it
+        lasts, wherever it falls in the aperture."""
+        period_ns = period_s * 1e9
+        k = max(1, min(COARSE_POINTS, int(np.ceil(period_s / SUBSAMPLE_S))))
+        bounds = start_ns + (np.arange(count + 1) * period_ns).astype(np.int64)
+        coarse = start_ns + ((np.arange(count * k) + 0.5) * period_ns / k).astype(np.int64)
+        fine = self.world.unsettled_instants(int(bounds[0]), int(bounds[-1]), int(FINE_S * 1e9))
+        nodes = np.unique(np.concatenate([bounds, coarse, fine]))
+        mw = 10 ** ((self.world.levels_db(nodes) + self.world.link.offset_db(self.world.surface)) / 10)
+        area = np.concatenate([[0.0], np.cumsum(np.diff(nodes) * (mw[1:] + mw[:-1]) / 2)])
+        at = np.searchsorted(nodes, bounds)
+        mw = np.diff(area[at]) / np.diff(nodes[at])
+        mw = mw + 10 ** (self.floor_dbm / 10) * np.abs(1 + 0.1 * self.rng.standard_normal(count))
         n = 1 if self.settings.rate == "FAST" or not self.settings.aver_state else self.settings.aver_count
         noise = self.rng.standard_normal(count) * self.noise_db / np.sqrt(n)
         return 10 * np.log10(mw) + noise

@@ -17,6 +17,9 @@ from rishw.model import Link, Surface, direction
 from rishw.model.transients import SurfaceState, TransientModel
 
 
+REACH_NS = 20_000_000_000  # how far back a measurement may ask: the angle history's span too
+MAX_SWITCHES = 50_000  # kept besides, whatever their age: the memory bound at any latch rate
+LATCH_LOG = 50_000  # the backdoor's log of the latest changes of the true surface
 SWITCH_AFTER_SEEN_NS = 1000  # a switch moved past what was seen goes this much later: the surface's
                              # times are float seconds, which cannot tell 1 ns apart after 52 days
 
@@ -30,7 +33,8 @@ class World:
         self.lock = threading.RLock()
         self._state = SurfaceState(self.surface.feed, self.surface.geometry.bits,
                                    np.zeros(self.surface.geometry.shape, dtype=np.uint8), self.transient)
-        self.latches: list[dict] = []  # every change of the true surface, for the backdoor
+        self.latches: deque = deque(maxlen=LATCH_LOG)  # the latest changes of the true surface
+        self.latch_count = 0  # every change ever: the backdoor's index into `latches`
         self.axis = Axis(limits)  # the turntable the surface stands on
         self.terminal_offset_deg = 0.0  # terminal azimuth seen from the surface at turntable angle 0
         self.terminal_el_deg = 0.0
@@ -60,7 +64,8 @@ class World:
 
     def levels_db(self, times_ns) -> np.ndarray:
         """Level toward the terminal at each instant (transients included), relative to the
-        broadside peak: steady instants in one vectorised field per table, the rest one by one."""
+        broadside peak: steady instants in one vectorised field per table, the rest with the
+        weights of each instant."""
         times_ns = np.asarray(times_ns, dtype=np.int64)
         if len(times_ns):
             self._wait_for_switches(int(times_ns.max()))
@@ -79,8 +84,9 @@ class World:
             groups, unsettled = self._state.steady_groups(times_ns / 1e9)
             for table, mask in groups:
                 power[mask] = np.abs(self.surface.field(table, u[mask])) ** 2
-            for i in unsettled:
-                power[i] = np.abs(self.surface.field_of_weights(self._state.weights(times_ns[i] / 1e9), u[i:i + 1])[0]) ** 2
+            for block in np.array_split(unsettled, -(-len(unsettled) // 2048)) if len(unsettled) else []:
+                weights = self._state.weights_many(times_ns[block] / 1e9)
+                power[block] = np.abs(self.surface.field_pairs(weights, u[block])) ** 2
         return 10 * np.log10(np.maximum(power, 1e-300) / self.surface.reference_power)
 
     def _history(self, since_ns: int) -> np.ndarray:
@@ -93,6 +99,21 @@ class World:
             if row[0] <= since_ns:
                 break
         return np.array(rows[::-1], dtype=float)
+
+    def unsettled_instants(self, start_ns: int, end_ns: int, step_ns: int) -> np.ndarray:
+        """A grid step_ns fine over where the surface is unsettled from start_ns to end_ns, one
+        point beyond each end of each stretch, and 1 ns before each switch (the rail drops at
+        its instant, not gradually): where a measurement must look closely."""
+        self._wait_for_switches(end_ns)
+        with self.lock:
+            horizon_ns = round(self._state.horizon_s * 1e9)
+            switches = np.round(np.array(self._state.switches_between((start_ns - horizon_ns) / 1e9,
+                                                                      end_ns / 1e9)) * 1e9).astype(np.int64)
+            grid = np.unique(np.concatenate([np.arange(a, b, step_ns) for a, b in
+                                             _merged(switches, horizon_ns, start_ns, end_ns)] + [switches - 1]))
+            unsettled = ~self._state.settled_many(grid / 1e9)
+        near = unsettled | np.roll(unsettled, 1) | np.roll(unsettled, -1)
+        return grid[near]
 
     def angles_at(self, times_ns) -> list[float | None]:
         """The true angle at each instant within the kept history (None outside it)."""
@@ -123,6 +144,18 @@ class World:
         with self.lock:
             flips = self._state.switch(host_ns / 1e9, table)
             self.latches.append({"host_ns": host_ns, "flips": flips, "source": source, **info})
+            self.latch_count += 1
+            if self.latch_count % 1024 == 0:  # bounded memory, pruned in batches
+                self._state.forget_before((host_ns - REACH_NS) / 1e9)
+                if len(self._state) > MAX_SWITCHES:
+                    self._state.forget_before(self._state.time_of(-MAX_SWITCHES) + self._state.horizon_s)
+
+    def latches_since(self, since: int) -> tuple[list[dict], int]:
+        """The backdoor's view: the changes from number `since` on that the log still holds, and
+        the total so far."""
+        with self.lock:
+            first = self.latch_count - len(self.latches)
+            return list(self.latches)[max(0, since - first):], self.latch_count
 
     def table(self) -> np.ndarray:
         with self.lock:
@@ -131,3 +164,17 @@ class World:
     def level_db(self, host_ns: int | None = None) -> float:
         """Level toward the terminal at host_ns (now by default), transients included."""
         return float(self.levels_db([time.monotonic_ns() if host_ns is None else host_ns])[0])
+
+
+def _merged(starts_ns: np.ndarray, length_ns: int, lo_ns: int, hi_ns: int) -> list[tuple[int, int]]:
+    """The union of [start, start + length) over the starts, within [lo, hi)."""
+    out: list[list[int]] = []
+    for a in starts_ns:
+        a, b = max(int(a), lo_ns), min(int(a) + length_ns, hi_ns)
+        if a >= b:
+            continue
+        if out and a <= out[-1][1]:
+            out[-1][1] = max(out[-1][1], b)
+        else:
+            out.append([a, b])
+    return [(a, b) for a, b in out]

@@ -52,6 +52,14 @@ class Surface:
         g = self.geometry
         return pattern.array_field(weights, g.row_offsets(), g.col_offsets(), g.k, u, self.element_q)
 
+    def field_pairs(self, weights, u) -> np.ndarray:
+        """Field of weight table k toward direction k, for K pairs (K, M, N) and (K, 3): (K,)."""
+        g = self.geometry
+        u = np.asarray(u, dtype=float).reshape(-1, 3)
+        a = np.exp(1j * g.k * (u[:, :2] @ g.col_offsets().T))  # (K, N)
+        b = np.exp(1j * g.k * (u[:, :2] @ g.row_offsets().T))  # (K, M)
+        return np.einsum("kmn,kn,km->k", weights, a, b) * pattern.element_factor(u, self.element_q)
+
     def level_db(self, tables, az_deg, el_deg=0.0) -> np.ndarray:
         """Level toward (az, el) relative to the peak of the broadside table, in dB."""
         u = direction(az_deg, el_deg)

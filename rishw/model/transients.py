@@ -21,6 +21,7 @@ The dip is never written down: it comes out of eq. 2 applied to these weights.
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,7 +62,9 @@ class SurfaceState:
     """The true state of the surface over time: its table and the transients of each switch.
 
     Used by the simulator and by the emulated chamber, which records every latch here and asks
-    for the weights at the instant a measurement is made. Queries may come in any order.
+    for the weights at the instant a measurement is made. Queries may come in any order; each
+    finds its switches by bisection (O(log n)), and `forget_before` drops what no query of a
+    later instant can reach, so an emulator that runs for hours stays as fast and as small.
     """
 
     def __init__(self, feed, bits: int, table: np.ndarray, model: TransientModel | None = None,
@@ -72,6 +75,12 @@ class SurfaceState:
         self._margins, self._unbiased_phase = self.model.element_draws(table.shape)
         self._times: list[float] = [t0_s]
         self._tables: list[np.ndarray] = [np.array(table, dtype=np.uint8)]
+        self._flips: list[int] = [0]  # elements changed by each switch
+
+    @property
+    def horizon_s(self) -> float:
+        """How long a switch can still disturb the surface (the rail's droop has died out)."""
+        return max(20 * self.model.recovery_s, self.model.switch_time_s)
 
     def switch(self, t_s: float, table: np.ndarray) -> int:
         """Record that `table` was applied at t_s (not before the last switch); returns the flips."""
@@ -81,16 +90,47 @@ class SurfaceState:
         flips = int(np.count_nonzero(table != self._tables[-1]))
         self._times.append(float(t_s))
         self._tables.append(table)
+        self._flips.append(flips)
         return flips
 
+    def forget_before(self, t_s: float) -> None:
+        """Drop the switches no query at t_s or later can see: older than the horizon, except the
+        table in force then (the one the next switch is compared with)."""
+        keep = bisect.bisect_right(self._times, t_s - self.horizon_s) - 1
+        if keep > 0:
+            del self._times[:keep], self._tables[:keep], self._flips[:keep]
+
+    def __len__(self) -> int:
+        return len(self._times)
+
+    def time_of(self, k: int) -> float:
+        return self._times[k]
+
+    def _index(self, t_s: float) -> int:
+        return max(0, bisect.bisect_right(self._times, t_s) - 1)
+
+    def _indices(self, times_s: np.ndarray) -> np.ndarray:
+        """_index for many instants: a search in the window of switches between their extremes."""
+        lo = self._index(float(times_s.min()))
+        hi = bisect.bisect_right(self._times, float(times_s.max()))
+        window = np.asarray(self._times[lo:max(hi, lo + 1)])
+        return lo + np.maximum(np.searchsorted(window, times_s, side="right") - 1, 0)
+
+    def switches_between(self, t0_s: float, t1_s: float) -> list[float]:
+        """The instants of the switches that changed an element, from t0_s to t1_s."""
+        lo, hi = bisect.bisect_left(self._times, t0_s), bisect.bisect_right(self._times, t1_s)
+        return [self._times[j] for j in range(max(lo, 1), hi) if self._flips[j]]
+
     def table_at(self, t_s: float) -> np.ndarray:
-        return self._tables[max(0, int(np.searchsorted(self._times, t_s, side="right")) - 1)]
+        return self._tables[self._index(t_s)]
 
     def steady_groups(self, times_s: np.ndarray):
         """For many instants: (table, mask) of the settled ones per table in force, and the
         indices of the unsettled ones, so that steady fields can be computed in one go."""
         times_s = np.asarray(times_s, dtype=float)
-        index = np.maximum(np.searchsorted(self._times, times_s, side="right") - 1, 0)
+        if not len(times_s):
+            return [], np.zeros(0, dtype=int)
+        index = self._indices(times_s)
         settled = self.settled_many(times_s)
         groups = [(self._tables[k], settled & (index == k)) for k in np.unique(index[settled])]
         return groups, np.flatnonzero(~settled)
@@ -98,52 +138,85 @@ class SurfaceState:
     def steady_weights(self, table: np.ndarray) -> np.ndarray:
         return self.feed.weights * np.exp(1j * state_phase(table, self.bits))
 
-    def _recent(self, t_s: float):
-        """Index of the table in force, the rail droop, and the switches still in transition."""
-        i = max(0, int(np.searchsorted(self._times, t_s, side="right")) - 1)
-        m = self.model
-        droop, moving = 0.0, []
-        if m.enabled:
-            for j in range(i, 0, -1):
-                age = t_s - self._times[j]
-                if age > 20 * m.recovery_s and age > m.switch_time_s:
-                    break  # older switches have no effect left
-                changed = self._tables[j - 1] != self._tables[j]
-                droop += np.count_nonzero(changed) * m.droop_per_flip * np.exp(-age / m.recovery_s)
-                if age < m.switch_time_s and changed.any():
-                    moving.append((j, changed, age / m.switch_time_s))
-        return i, droop, moving
-
     def weights(self, t_s: float) -> np.ndarray:
         """Complex reflection of every element at t_s, transients included."""
-        i, droop, moving = self._recent(t_s)
-        w = self.steady_weights(self._tables[i])
-        for j, changed, s in reversed(moving):
-            mix = (1 - s) * self.steady_weights(self._tables[j - 1]) + s * self.steady_weights(self._tables[j])
-            w = np.where(changed, mix, w)
-        under = self._margins < droop
-        if under.any():
-            phase = self.feed.phase_rad + self._unbiased_phase
-            w = np.where(under, self.feed.amplitude * self.model.unbiased_amplitude * np.exp(1j * phase), w)
-        return w
+        return self.weights_many(np.array([t_s]))[0]
+
+    def _switches_near(self, t0_s: float, t1_s: float):
+        """The switches that changed an element and can disturb t0_s .. t1_s: index, instant, flips."""
+        lo = max(1, bisect.bisect_left(self._times, t0_s - self.horizon_s))
+        js = [j for j in range(lo, bisect.bisect_right(self._times, t1_s)) if self._flips[j]]
+        return (np.array(js, dtype=int), np.array([self._times[j] for j in js], dtype=float),
+                np.array([self._flips[j] for j in js], dtype=float))
+
+    def _disturbance(self, times_s: np.ndarray):
+        """For many instants: the rail droop, and the switches in motion as (switch indices,
+        instant indices, fraction done) groups, oldest first. The droop is a sum of decaying
+        exponentials: a running sum over the switches in order, 100 recovery times at a time so
+        the exponentials stay finite; the cost is instants plus switches, not their product."""
+        m = self.model
+        droop = np.zeros(times_s.shape)
+        moving = []
+        if not m.enabled or not len(times_s) or len(self._times) < 2:
+            return droop, moving
+        t_min = float(times_s.min())
+        js, tj, fj = self._switches_near(t_min, float(times_s.max()))
+        if not len(js):
+            return droop, moving
+        last = np.searchsorted(tj, times_s, side="right") - 1  # the newest switch at or before each
+        span = 100 * m.recovery_s
+        chunk = np.floor((times_s - t_min) / span)
+        for c in np.unique(chunk):
+            at = np.flatnonzero(chunk == c)
+            ref = t_min + c * span
+            first, end = np.searchsorted(tj, [ref - self.horizon_s, ref + span], side="right")
+            terms = np.cumsum(fj[first:end] * np.exp((tj[first:end] - ref) / m.recovery_s))
+            k = last[at] - first
+            ok = k >= 0
+            droop[at[ok]] = m.droop_per_flip * np.exp(-(times_s[at[ok]] - ref) / m.recovery_s) * terms[k[ok]]
+        # a switch is in motion for switch_time_s: at most `lags` + 1 of them at once
+        lags = int(np.max(np.arange(len(tj)) - np.searchsorted(tj, tj - m.switch_time_s, side="right")))
+        for lag in range(lags, -1, -1):
+            i = last - lag
+            age = times_s - tj[np.maximum(i, 0)]
+            ok = np.flatnonzero((i >= 0) & (age < m.switch_time_s))
+            if len(ok):
+                moving.append((js[i[ok]], ok, age[ok] / m.switch_time_s))
+        return droop, moving
 
     def settled_many(self, times_s: np.ndarray) -> np.ndarray:
         """settled() for many instants at once (the power meter asks thousands a second)."""
         times_s = np.asarray(times_s, dtype=float)
-        out = np.ones(times_s.shape, dtype=bool)
-        m = self.model
-        if not m.enabled or not len(times_s) or len(self._times) < 2:
-            return out
-        horizon = max(20 * m.recovery_s, m.switch_time_s)
-        first = max(1, int(np.searchsorted(self._times, times_s.min() - horizon)))
-        droop = np.zeros(times_s.shape)
-        for j in range(first, len(self._times)):
-            age = times_s - self._times[j]
-            after = age >= 0
-            flips = np.count_nonzero(self._tables[j - 1] != self._tables[j])
-            droop += np.where(after, flips * m.droop_per_flip * np.exp(-np.clip(age, 0, None) / m.recovery_s), 0.0)
-            out &= ~(after & (age < m.switch_time_s) & (flips > 0))
-        return out & ~(droop > self._margins.min())
+        droop, moving = self._disturbance(times_s)
+        out = ~(droop > self._margins.min())
+        for _, which, _ in moving:
+            out[which] = False
+        return out
+
+    def weights_many(self, times_s: np.ndarray) -> np.ndarray:
+        """Complex reflection of every element at each instant, transients included: (K, M, N)."""
+        times_s = np.asarray(times_s, dtype=float)
+        if not len(times_s):
+            return np.zeros((0,) + self._margins.shape, dtype=complex)
+        index = self._indices(times_s)
+        droop, moving = self._disturbance(times_s)
+        # the steady weights of every table involved, once each
+        needed = np.unique(np.concatenate([index] + [np.concatenate([j - 1, j]) for j, _, _ in moving]))
+        stack = np.stack([self._tables[k] for k in needed])
+        steady = self.feed.weights * np.exp(1j * state_phase(stack, self.bits))
+        w = steady[np.searchsorted(needed, index)]
+        for switches, which, done in moving:  # oldest first: a later switch's motion wins
+            before = np.searchsorted(needed, switches - 1)
+            after = np.searchsorted(needed, switches)
+            s = done[:, None, None]
+            changed = stack[before] != stack[after]
+            w[which] = np.where(changed, (1 - s) * steady[before] + s * steady[after], w[which])
+        under = self._margins[None] < droop[:, None, None]
+        if under.any():
+            unbiased = self.feed.amplitude * self.model.unbiased_amplitude * np.exp(
+                1j * (self.feed.phase_rad + self._unbiased_phase))
+            w = np.where(under, unbiased[None], w)
+        return w
 
     def settled(self, t_s: float) -> bool:
         """True when no switch still disturbs the surface at t_s."""
