@@ -1,0 +1,229 @@
+"""The RIS controller's link: frames over any pyserial URL, stop-and-wait with retransmission.
+
+A device path, a pty, `socket://host:port` (a serial-to-Ethernet bridge), `spy://...` for a
+traffic dump: the transport is pyserial's `serial_for_url`. Requests are stop-and-wait: one
+frame out, its reply back; on a timeout the very same frame (same sequence number) goes again,
+which the device answers from its cache if it had already acted, so a lost ACK never applies a
+row twice or skips one. A vanished port is reopened within reconnect_s. LATCHED reports, which
+come unasked, are kept in `events`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections import deque
+
+import numpy as np
+import serial
+import structlog
+
+import firmware_protocol as fp
+from rishw.errors import RishwError
+
+log = structlog.get_logger("rishw.drivers.ris")
+
+POLL_S = 0.05  # longest single wait on the port, so a deadline is never overshot by more
+
+
+class RisError(RishwError):
+    """The RIS controller did not do what was asked."""
+
+
+class RisConnectionError(RisError):
+    pass
+
+
+class RisTimeoutError(RisError):
+    pass
+
+
+class RisNakError(RisError):
+    def __init__(self, message: str, code: int) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+class RisStateError(RisError):
+    """The surface holds something other than what the host commanded (it says what)."""
+
+    def __init__(self, message: str, actual: np.ndarray | None = None) -> None:
+        super().__init__(message)
+        self.actual = actual
+
+
+class RisLink:
+    def __init__(self, url: str, baudrate: int = 115200, *, timeout_s: float | None = None, retries: int = 3,
+                 reconnect_s: float = 5.0) -> None:
+        self.url = url
+        self.baudrate = baudrate
+        self.retries = retries
+        self.reconnect_s = reconnect_s
+        self._timeout_s = timeout_s
+        self.port: serial.SerialBase | None = None
+        self.events: deque[fp.Latched] = deque(maxlen=4096)  # LATCHED notifications, oldest first
+        self._decoder = fp.StreamDecoder()
+        self._inbox: list[fp.Message] = []
+        self.rx_ns = 0  # CLOCK_MONOTONIC of the last read from the port
+        self._seq = int(time.monotonic_ns() // 1000) & 0xFFFF  # not 0 after every restart of the host
+        self.log = log.bind(port=url)
+
+    # ------------------------------------------------------------------ connection
+    def close(self) -> None:
+        if self.port is not None:
+            try:
+                self.port.close()
+            except (serial.SerialException, OSError):
+                pass
+            self.port = None
+
+    def _open_port(self) -> None:
+        try:
+            self.port = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=0.01, write_timeout=2.0)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise RisConnectionError(f"RIS controller at {self.url}: cannot open the port ({exc}); check the cable, "
+                                     f"the adapter and that no other program holds the port") from None
+        self._decoder.reset()
+        self._inbox.clear()
+        try:
+            self.port.write(fp.DELIMITER)  # ends any partial frame the device may hold
+        except (serial.SerialException, OSError) as exc:
+            self.close()
+            raise RisConnectionError(f"RIS controller at {self.url}: the port opened but cannot be written ({exc})") \
+                from None
+
+    def _reconnect(self, why: Exception) -> None:
+        self.log.warning("ris port lost, reconnecting", error=str(why), within_s=self.reconnect_s)
+        self.close()
+        deadline = time.monotonic() + self.reconnect_s
+        while True:
+            try:
+                self._open_port()
+                self.log.info("ris port back")
+                return
+            except RisConnectionError as exc:
+                if time.monotonic() >= deadline:
+                    raise RisConnectionError(f"RIS controller at {self.url} vanished and did not come back within "
+                                             f"{self.reconnect_s:g} s ({why}); check the USB cable or the bridge, "
+                                             f"then reconnect") from exc
+                time.sleep(0.05)
+
+    # ------------------------------------------------------------------ requests
+    def next_seq(self) -> int:
+        self._seq = (self._seq + 1) & 0xFFFF
+        return self._seq
+
+    def timeout_for(self, frame: bytes) -> float:
+        """Frame out, the longest reply back, the device's processing, and margin for the OS."""
+        if self._timeout_s is not None:
+            return self._timeout_s
+        return 0.05 + (len(frame) + 64) * 10 / self.baudrate * 2
+
+    def request(self, msg: fp.Message, expect: type = fp.Ack):
+        """Send msg (a fresh seq is assigned), return its reply of type `expect`."""
+        seq = self.next_seq()
+        msg = dataclasses.replace(msg, seq=seq)
+        return self.exchange(fp.encode(msg), seq, expect, msg.TYPE.name)
+
+    def exchange(self, frame: bytes, seq: int, expect: type, what: str):
+        """Write an encoded frame, wait for the reply with its seq; retransmit the same frame on a timeout."""
+        timeout = self.timeout_for(frame)
+        for attempt in range(self.retries + 1):
+            try:
+                if self.port is None:
+                    raise serial.SerialException("port closed")
+                self.port.write(frame)
+                reply = self._wait_reply(seq, timeout)
+            except (serial.SerialException, OSError) as exc:
+                self._reconnect(exc)
+                continue
+            if reply is None:
+                self.log.warning("ris reply timeout, retransmitting", request=what, seq=seq, attempt=attempt + 1)
+                continue
+            if isinstance(reply, fp.Nak):
+                if reply.code == fp.NakCode.BUSY and attempt < self.retries:
+                    time.sleep(timeout)
+                    continue
+                raise RisNakError(f"RIS controller at {self.url} refused {what}: {reply.meaning} "
+                                  f"(code 0x{reply.code:02x}, detail {reply.detail})", reply.code)
+            if not isinstance(reply, expect):
+                raise RisError(f"RIS controller at {self.url} answered {what} with {type(reply).__name__}, "
+                               f"expected {expect.__name__}: firmware and host disagree on the protocol")
+            return reply
+        raise RisTimeoutError(f"RIS controller at {self.url}: no reply to {what} after {self.retries + 1} tries of "
+                              f"{timeout * 1e3:.0f} ms; check power, the baud rate ({self.baudrate}) and the cable")
+
+    def round_trip(self, frame: bytes, seq: int):
+        """One try of an encoded frame: (host clock just before the write, the reply or None).
+        The reply's arrival is `rx_ns`. A lost port is reopened (and the try gives None)."""
+        written = time.monotonic_ns()
+        try:
+            if self.port is None:
+                raise serial.SerialException("port closed")
+            self.port.write(frame)
+            return written, self._wait_reply(seq, self.timeout_for(frame))
+        except (serial.SerialException, OSError) as exc:
+            self._reconnect(exc)
+            return written, None
+
+    def _wait_reply(self, seq: int, timeout: float):
+        deadline = time.monotonic() + timeout
+        while True:
+            for msg in self._inbox:
+                if msg.seq == seq:
+                    self._inbox.clear()  # anything else is a late duplicate of an answered request
+                    return msg
+            self._inbox.clear()
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            self._receive(remaining)
+
+    def poll_replies(self, seqs) -> dict:
+        """Read what has arrived and return the replies to the given seqs (frames another process
+        wrote to this port: the step process of host timing); LATCHED reports go to `events`."""
+        self._receive(0.0)
+        wanted = set(seqs)
+        found = {m.seq: m for m in self._inbox if m.seq in wanted}
+        self._inbox = [m for m in self._inbox if m.seq not in wanted]
+        return found
+
+    def port_fd(self) -> int:
+        """The port's file descriptor, for a process that writes to it (serial, pty or socket://)."""
+        return self.port.fileno()
+
+    def _receive(self, wait_s: float) -> None:
+        """Decode what has arrived, waiting up to wait_s for a first byte; rx_ns: when it was read.
+
+        The port's timeout is set only when it changes (pyserial reconfigures the port for each
+        change), and bytes already waiting are read at once, so rx_ns follows the arrival closely.
+        """
+        if self.port is None:  # lost, and not back within reconnect_s
+            raise RisConnectionError(f"RIS controller at {self.url}: not connected (the port was lost); check the "
+                                     f"cable or the bridge, then reconnect")
+        timeout = min(wait_s, POLL_S)
+        if self.port.timeout != timeout:
+            self.port.timeout = timeout
+        data = self.port.read(max(1, self.port.in_waiting))
+        while data and self.port.in_waiting:  # socket:// says 1 for "some", a serial port the count
+            data += self.port.read(self.port.in_waiting)
+        self.rx_ns = time.monotonic_ns()
+        for msg in self._decoder.feed(data):
+            if isinstance(msg, fp.Latched):
+                self.on_latched(msg)
+                self.events.append(msg)
+            else:
+                self._inbox.append(msg)
+
+    def poll_events(self, wait_s: float = 0.0) -> list[fp.Latched]:
+        """Read what has arrived (waiting up to wait_s for something) and return the LATCHED events."""
+        deadline = time.monotonic() + wait_s
+        while True:
+            self._receive(max(0.0, deadline - time.monotonic()))
+            if self.events or time.monotonic() >= deadline:
+                events = list(self.events)
+                self.events.clear()
+                return events
+
+    def on_latched(self, event: fp.Latched) -> None:
+        """A LATCHED report has arrived (before it is queued in `events`)."""
