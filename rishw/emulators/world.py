@@ -17,6 +17,7 @@ from rishw.model import Link, Surface, direction
 from rishw.model.transients import SurfaceState, TransientModel
 
 
+LONG_ANGLES = 60_000  # 10 minutes of turntable angles at 100 per second, for the backdoor
 REACH_NS = 20_000_000_000  # how far back a measurement may ask: the angle history's span too
 MAX_SWITCHES = 50_000  # kept besides, whatever their age: the memory bound at any latch rate
 LATCH_LOG = 50_000  # the backdoor's log of the latest changes of the true surface
@@ -39,6 +40,8 @@ class World:
         self.terminal_offset_deg = 0.0  # terminal azimuth seen from the surface at turntable angle 0
         self.terminal_el_deg = 0.0
         self._angles: deque = deque(maxlen=20_000)  # (host_ns, axis position): 20 s at 1 kHz
+        self._long_angles: deque = deque(maxlen=LONG_ANGLES)  # every 10th of them: the backdoor's 10 min
+        self._steps = 0
         self.observed_ns = 0  # the latest instant a measurement has taken the surface at
         # the RIS controller's next timed latch (host ns), announced by its front-end: a measurement
         # of the instants after it waits for it to run (a real timer never misses its instant;
@@ -52,6 +55,9 @@ class World:
         self.axis.step(host_ns)
         with self.axis.lock:
             self._angles.append((host_ns, self.axis.position))
+            self._steps += 1
+            if self._steps % 10 == 0:
+                self._long_angles.append((host_ns, self.axis.position))
 
     def announce_switch(self, host_ns: int | None) -> None:
         with self._switches:
@@ -116,13 +122,18 @@ class World:
         return grid[near]
 
     def angles_at(self, times_ns) -> list[float | None]:
-        """The true angle at each instant within the kept history (None outside it)."""
+        """The true angle at each instant within the kept history (None outside it): the last
+        20 s at the axis's own steps, the 10 minutes before at every tenth of them."""
         with self.axis.lock:
-            history = np.array(self._angles, dtype=float)
+            recent = np.array(self._angles, dtype=float)
+            older = np.array(self._long_angles, dtype=float)
         t = np.asarray(times_ns, dtype=float)
-        inside = (t >= history[0, 0]) & (t <= history[-1, 0])
-        values = np.interp(t, history[:, 0], history[:, 1])
-        return [float(v) if ok else None for v, ok in zip(values, inside)]
+        out = np.full(len(t), np.nan)
+        for history in (older, recent):  # the finer one wins where both hold the instant
+            if len(history) >= 2:
+                inside = (t >= history[0, 0]) & (t <= history[-1, 0])
+                out[inside] = np.interp(t[inside], history[:, 0], history[:, 1])
+        return [float(v) if np.isfinite(v) else None for v in out]
 
     @property
     def terminal_az_deg(self) -> float:

@@ -120,23 +120,47 @@ def summarize(spec, steps: list[dict], samples: dict, lost_samples: int, ended: 
 
 
 def figure(path, samples: dict, steps: list[dict], title: str):
-    """Received level against angle and time, the switches marked, the simulation overlaid (Fig. 8)."""
+    """Received level against angle and time, the switches marked, the simulation overlaid (Fig. 8).
+
+    Each trace is drawn through its minimum and maximum per PLOT_BINS stretch (every dip stays
+    visible): a two-minute run has 240,000 samples, which drawn as they are would hold the
+    interpreter for most of a second while the drivers' threads wait."""
     from rishw.plots import _save, plt
 
     fig, (ax_a, ax_t) = plt.subplots(2, 1, figsize=(9, 7))
     t0 = samples["t_ns"][0] if len(samples["t_ns"]) else 0
     t_ms = (samples["t_ns"] - t0) / 1e6
     for ax, x, label in ((ax_a, samples["angle_deg"], "turntable angle (deg)"), (ax_t, t_ms, "time (ms)")):
-        ax.plot(x, samples["level_db"], lw=0.8, label="measured")
-        ax.plot(x, samples["sim_db"], lw=0.8, ls="--", label="simulated (steady)")
+        ax.plot(*envelope(x, samples["level_db"]), lw=0.8, label="measured")
+        ax.plot(*envelope(x, samples["sim_db"]), lw=0.8, ls="--", label="simulated (steady)")
         ax.set_xlabel(label)
         ax.set_ylabel("level (dB re broadside peak)")
         ax.grid(alpha=0.3)
-    for s in steps:
-        if s.get("latched_ns") is not None:
-            ax_t.axvline((s["latched_ns"] - t0) / 1e6, color="grey", lw=0.4)
-            if s.get("angle_at_switch_deg") is not None:
-                ax_a.axvline(s["angle_at_switch_deg"], color="grey", lw=0.4)
+    latched = [s for s in steps if s.get("latched_ns") is not None]
+    marks = dict(color="grey", lw=0.4)
+    ax_t.vlines([(s["latched_ns"] - t0) / 1e6 for s in latched], 0, 1, transform=ax_t.get_xaxis_transform(), **marks)
+    ax_a.vlines([s["angle_at_switch_deg"] for s in latched if s.get("angle_at_switch_deg") is not None], 0, 1,
+                transform=ax_a.get_xaxis_transform(), **marks)
     ax_a.legend(loc="lower left")
     ax_a.set_title(title)
     return _save(fig, path)
+
+
+PLOT_BINS = 2000
+
+
+def envelope(x: np.ndarray, y: np.ndarray, bins: int = PLOT_BINS) -> tuple[np.ndarray, np.ndarray]:
+    """(x, y) through each bin's minimum and maximum of y, in order: at most 2 * bins points."""
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    if len(x) <= 2 * bins:
+        return x, y
+    edges = np.linspace(0, len(x), bins + 1).astype(int)
+    out = []
+    for a, b in zip(edges[:-1], edges[1:]):
+        seg = y[a:b]
+        if not np.isfinite(seg).any():
+            continue
+        i, j = sorted((a + int(np.nanargmin(seg)), a + int(np.nanargmax(seg))))
+        out += [i, j]
+    idx = np.array(out, dtype=int)
+    return x[idx], y[idx]
