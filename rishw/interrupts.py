@@ -8,6 +8,7 @@ import sys
 from contextlib import contextmanager
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+ESTOP = signal.SIGUSR1  # the daemon's emergency stop of a `rishw run`: quick stop, not a halt
 
 
 class Interrupted(KeyboardInterrupt):
@@ -15,7 +16,7 @@ class Interrupted(KeyboardInterrupt):
 
     def __init__(self, signum: int) -> None:
         self.signum = signum
-        self.signal_name = signal.Signals(signum).name
+        self.signal_name = "emergency stop" if signum == ESTOP else signal.Signals(signum).name
         super().__init__(self.signal_name)
 
     @property
@@ -24,8 +25,8 @@ class Interrupted(KeyboardInterrupt):
 
 
 @contextmanager
-def signals_raise():
-    """Within the block, the first of SIGNALS raises Interrupted; later ones only say we are stopping."""
+def signals_raise(signals=SIGNALS):
+    """Within the block, the first of `signals` raises Interrupted; later ones only say we are stopping."""
     raised = []
 
     def handler(signum, frame):
@@ -35,7 +36,7 @@ def signals_raise():
         raised.append(signum)
         raise Interrupted(signum)
 
-    previous = {sig: signal.signal(sig, handler) for sig in SIGNALS}
+    previous = {sig: signal.signal(sig, handler) for sig in signals}
     try:
         yield
     finally:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from rishw.cli.common import add_surface_flags, load_config, output_dir, print_json
 from rishw.errors import ConfigError, RishwError
-from rishw.interrupts import Interrupted, signals_raise
+from rishw.interrupts import ESTOP, SIGNALS, Interrupted, signals_raise
 from rishw.priority import raise_thread_priority
 
 
@@ -51,7 +51,7 @@ def cmd_run(args) -> int:
     root = output_dir(args.out)
     raise_thread_priority(why="rishw run")  # before the drivers' threads, which inherit it
     emulator_args = ("--config", args.config) if args.config else ()
-    with signals_raise():
+    with signals_raise(SIGNALS + (ESTOP,)):
         try:
             with session.chamber(cfg, args.emulated, emulator_args) as (inst, sections, _):
                 with Progress(spec.name) as progress:

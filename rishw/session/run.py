@@ -102,14 +102,7 @@ class Run:
 
     def _check(self):
         spec, tt, info = self.spec, self.turntable, self.inst.ris.info
-        start, end = spec.from_deg - spec.preroll_deg, spec.to_deg + spec.postroll_deg
-        for what, angle in (("from_deg - preroll_deg", start), ("to_deg + postroll_deg", end)):
-            if not tt.min_deg <= angle <= tt.max_deg:
-                raise ConfigError(f"session {what} = {angle:g} deg is outside the turntable's soft limits "
-                                  f"{tt.min_deg:g} .. {tt.max_deg:g} deg; nothing moved")
-        if spec.speed_deg_s > tt.max_speed_deg_s:
-            raise ConfigError(f"session speed_deg_s = {spec.speed_deg_s:g} is above the turntable's "
-                              f"max_speed_deg_s = {tt.max_speed_deg_s:g}; nothing moved")
+        spec.check_motion(tt.min_deg, tt.max_deg, tt.max_speed_deg_s)
         plan = self.given_plan or spec.build_plan(self.cfg.surface)
         if plan.shape != (info.rows, info.cols) or plan.bits != info.bits:
             raise ConfigError(f"session plan {spec.plan!r} is for a {plan.shape[0]} x {plan.shape[1]}, "
@@ -230,7 +223,7 @@ class Run:
     def _finish(self, ended: str, moved: bool, listener, sink) -> RunResult:
         inst = self.inst
         if moved:
-            stopped = self.turntable.stop_safely()
+            stopped = self._emergency_stop() if ended == "emergency stop" else self.turntable.stop_safely()
             log.info("turntable stopped" if stopped else "turntable stop NOT confirmed: check it", why=ended)
         self.turntable.remove_listener(listener)
         try:
@@ -250,6 +243,18 @@ class Run:
         except Exception as exc:  # noqa: BLE001 - the JSON files hold everything already
             log.error("run.h5 not written", error=str(exc))
         return RunResult(self.writer.path, summary)
+
+    def _emergency_stop(self) -> bool:
+        """A quick stop (the drive's own fastest ramp; it then stays disabled), confirmed by the
+        stream; if that fails, the ordinary stop, which tries a quick stop too."""
+        try:
+            self.turntable.quick_stop()
+            log.warning("turntable quick stop sent: emergency stop")
+            self.turntable.wait_until_stopped(5.0)
+            return True
+        except Exception as exc:  # noqa: BLE001 - a failed quick stop must not end the stopping
+            log.error("quick stop not confirmed, stopping again", error=str(exc))
+            return self.turntable.stop_safely()
 
     def _write_results(self, ended: str) -> dict:
         writer, surface = self.writer, self.cfg.surface

@@ -79,6 +79,17 @@ class SessionSpec:
     def duration_s(self) -> float:
         return (self.to_deg - self.from_deg) / self.speed_deg_s
 
+    def check_motion(self, min_deg: float, max_deg: float, max_speed_deg_s: float) -> None:
+        """The whole rotation, run-up and run-down included, within a turntable's soft limits."""
+        start, end = self.from_deg - self.preroll_deg, self.to_deg + self.postroll_deg
+        for what, angle in (("from_deg - preroll_deg", start), ("to_deg + postroll_deg", end)):
+            if not min_deg <= angle <= max_deg:
+                raise ConfigError(f"session {what} = {angle:g} deg is outside the turntable's soft limits "
+                                  f"{min_deg:g} .. {max_deg:g} deg; nothing moved")
+        if self.speed_deg_s > max_speed_deg_s:
+            raise ConfigError(f"session speed_deg_s = {self.speed_deg_s:g} is above the turntable's "
+                              f"max_speed_deg_s = {max_speed_deg_s:g}; nothing moved")
+
     def build_plan(self, surface) -> plans.Plan:
         move = plans.Move(self.from_deg, self.to_deg, self.duration_s)
         return plans.build(self.plan, surface, move, steps=self.steps, flips=self.flips, at_deg=self.switch_deg)
