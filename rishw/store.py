@@ -61,6 +61,17 @@ class RunWriter:
             self._files[stream].write(line + "\n")
             self.counts[stream] += 1
 
+    def append_many(self, stream: str, records) -> None:
+        """Many records in one write: a loop of small writes releases and retakes the GIL at
+        every buffer's flush, and CPython then starves the other threads (the drivers'
+        heartbeat and receive threads) for up to a second; one write does not."""
+        text = "".join(json.dumps(r, default=_jsonable) + "\n" for r in records)
+        with self._lock:
+            if self._closed.is_set():
+                return
+            self._files[stream].write(text)
+            self.counts[stream] += text.count("\n")
+
     def write_json(self, name: str, data) -> Path:
         """A whole file at once (written aside, then renamed: never half a file)."""
         path = self.path / name

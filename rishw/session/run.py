@@ -275,9 +275,9 @@ class Run:
         offset_db = self.cfg.link.offset_db(surface)
         level_db = dbm - offset_db
         sim = analysis.simulated_db(surface, self.plan.tables(), [s.plan_index for s in self.steps], active, angle)
-        for i in range(len(t_ns)):
-            writer.append("samples", {"t_ns": int(t_ns[i]), "dbm": float(dbm[i]), "angle_deg": _num(angle[i]),
-                                      "step": int(active[i]), "sim_dbm": _num(sim[i] + offset_db)})
+        writer.append_many("samples", ({"t_ns": int(t_ns[i]), "dbm": float(dbm[i]), "angle_deg": _num(angle[i]),
+                                        "step": int(active[i]), "sim_dbm": _num(sim[i] + offset_db)}
+                                       for i in range(len(t_ns))))
         samples = {"t_ns": t_ns, "dbm": dbm, "level_db": level_db, "sim_db": sim, "angle_deg": angle}
         summary = analysis.summarize(self.spec, steps, samples, acq.lost if acq is not None else 0, ended,
                                      {"sample_rate_hz": acq.rate_per_s if acq is not None else None})
