@@ -44,7 +44,8 @@ def version() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from rishw.cli import demo_cmd, emulate_cmd, ris_cmd, run_cmd, simulate_cmd, surface_cmds, turntable_cmd
+    from rishw.cli import (daemon_cmd, demo_cmd, emulate_cmd, ris_cmd, run_cmd, simulate_cmd, surface_cmds,
+                           turntable_cmd)
 
     parser = Parser(prog="rishw", description="RIS beam-tracking rig: model, plans, instruments.")
     parser.add_argument("--version", action="version", version=f"rishw {version()}")
@@ -57,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     emulate_cmd.register(sub)
     run_cmd.register(sub)
     demo_cmd.register(sub)
+    daemon_cmd.register(sub)
     return parser
 
 

@@ -1,0 +1,59 @@
+"""The daemon's live events (steps, levels, angles, state changes): published from threads,
+streamed to every subscriber of the API's Server-Sent Events. A slow subscriber loses its
+oldest events (its queue is bounded), never blocks a publisher."""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import threading
+import time
+from collections import deque
+
+SUBSCRIBER_QUEUE = 1000
+RECENT = 200  # kept for a new subscriber's first look
+
+
+class EventHub:
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._subscribers: list[tuple[asyncio.AbstractEventLoop, asyncio.Queue]] = []
+        self.recent: deque = deque(maxlen=RECENT)
+        self._ids = itertools.count(1)
+
+    def publish(self, kind: str, **data) -> None:
+        event = {"id": next(self._ids), "type": kind, "t": time.time(), **data}
+        with self._lock:
+            self.recent.append(event)
+            subscribers = list(self._subscribers)
+        for loop, q in subscribers:
+            try:
+                loop.call_soon_threadsafe(_put, q, event)
+            except RuntimeError:  # that loop has closed
+                self.unsubscribe(q)
+
+    def subscribe(self) -> asyncio.Queue:
+        q: asyncio.Queue = asyncio.Queue(SUBSCRIBER_QUEUE)
+        with self._lock:
+            self._subscribers.append((asyncio.get_running_loop(), q))
+        return q
+
+    def unsubscribe(self, q: asyncio.Queue) -> None:
+        with self._lock:
+            self._subscribers = [(lp, s) for lp, s in self._subscribers if s is not q]
+
+    def close(self) -> None:
+        """Every stream ends (a None to each subscriber): a server shutting down does not wait on them."""
+        with self._lock:
+            subscribers, self._subscribers = self._subscribers, []
+        for loop, q in subscribers:
+            try:
+                loop.call_soon_threadsafe(_put, q, None)
+            except RuntimeError:
+                pass
+
+
+def _put(q: asyncio.Queue, event) -> None:
+    if q.full():
+        q.get_nowait()
+    q.put_nowait(event)

@@ -1,0 +1,242 @@
+"""One session at a time from the queue, each as a `rishw run` process of its own.
+
+The run's process is exactly what `rishw run` is, so a service around it costs the run's timing
+nothing, and a crash of the run never takes the queue with it (bluesky-queueserver's worker).
+Abort is SIGINT to that process (its `finally` stops the turntable, cancels the timed latches,
+closes the run files); the emergency stop is SIGUSR1 (a quick stop on the drive), and if the
+process does not end within ESTOP_WAIT_S it is killed, and the drive's heartbeat consumer
+stops the table. The run directory is followed as it is written, for the live events.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import structlog
+
+from rishw.daemon.events import EventHub
+from rishw.daemon.instruments import InstrumentMonitor
+from rishw.daemon.queue import Item, SessionQueue
+from rishw.interrupts import ESTOP
+
+log = structlog.get_logger("rishw.daemon")
+
+ABORT_WAIT_S = 20.0  # an aborted run stops the table and writes its files within this
+ESTOP_WAIT_S = 2.0
+FOLLOW_S = 0.1
+
+
+class Worker:
+    def __init__(self, queue: SessionQueue, hub: EventHub, monitor: InstrumentMonitor, chamber_file: Path,
+                 runs_root: Path, state_dir: Path) -> None:
+        self.queue, self.hub, self.monitor = queue, hub, monitor
+        self.chamber_file, self.runs_root, self.state_dir = chamber_file, runs_root, state_dir
+        self.running_queue = False  # takes the next item when one ends
+        self.stopped_because: str | None = None
+        self.proc: subprocess.Popen | None = None
+        self._ending: str | None = None  # why the daemon ended the current run ("aborted", ...)
+        self._pending: int | None = None  # the signal for a run aborted while its process starts
+        self._proc_lock = threading.Lock()
+        self._closed = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="session-worker", daemon=True)
+
+    # ------------------------------------------------------------------ control
+    def start(self) -> None:
+        self._thread.start()
+
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def start_queue(self) -> None:
+        with self.queue.lock:
+            self.running_queue, self.stopped_because = True, None
+            self.queue.changed.notify_all()
+        self.hub.publish("queue", state="running")
+
+    def stop_queue(self, why: str = "stopped") -> None:
+        """No new item starts; the running one goes on (abort ends it)."""
+        with self.queue.lock:
+            self.running_queue, self.stopped_because = False, why
+            self.queue.changed.notify_all()
+        self.hub.publish("queue", state="stopped", why=why)
+
+    def abort(self, why: str = "aborted", sig: int = signal.SIGINT) -> bool:
+        """End the running session (the queue stops too); False if none was running. A session
+        taken from the queue whose process is still starting gets the signal as it starts."""
+        self.stop_queue(why)
+        with self._proc_lock:
+            proc = self.proc
+            if proc is None or proc.poll() is not None:
+                if self.queue.running is None:
+                    return False
+                self._ending, self._pending = why, sig
+                return True
+            self._ending = why
+            proc.send_signal(sig)
+        log.warning("session ended by the daemon", why=why, pid=proc.pid)
+        return True
+
+    def estop(self) -> dict:
+        """Stop the turntable at once: quick stop by the run's process, killed if it does not end."""
+        t0 = time.monotonic()
+        proc = self.proc
+        if not self.abort("emergency stop", ESTOP):
+            return {"session": None, "note": "no session was running: the daemon commands no motion; a turntable "
+                                             "moved by another program is stopped there or by the hardware stop"}
+        try:
+            proc.wait(ESTOP_WAIT_S)
+            how = "quick stop by the run's process"
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            how = "the run's process killed: the drive's heartbeat consumer stops the table"
+        log.critical("emergency stop", how=how, elapsed_s=round(time.monotonic() - t0, 3))
+        return {"session": "ended", "how": how, "elapsed_s": time.monotonic() - t0}
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while self.proc is not None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return self.proc is None
+
+    def close(self, timeout_s: float = 4.0) -> None:
+        """Abort what runs (turntable stopped, run files complete) and end the worker."""
+        self._closed.set()
+        self.abort("daemon stopping", signal.SIGTERM)
+        with self.queue.lock:
+            self.queue.changed.notify_all()
+        self._thread.join(timeout_s)
+        proc = self.proc
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+
+    # ------------------------------------------------------------------ the loop
+    def _next(self) -> Item | None:
+        with self.queue.lock:
+            self.queue.changed.wait_for(lambda: self._closed.is_set() or (self.running_queue and self.queue.items), 1.0)
+            if self._closed.is_set() or not (self.running_queue and self.queue.items):
+                return None
+        missing = self.monitor.missing()
+        if missing:
+            why = "; ".join(f"{n}: {e}" for n, e in missing.items())
+            self.stop_queue(f"instruments missing ({why}); the next session waits")
+            log.error("session not started: instruments missing", missing=missing)
+            return None
+        with self._proc_lock:
+            self._ending, self._pending = None, None
+        return self.queue.take()
+
+    def _loop(self) -> None:
+        while not self._closed.is_set():
+            item = self._next()
+            if item is None:
+                continue
+            ended, run_dir = "failed: the run did not start", None
+            try:
+                ended, run_dir = self._run(item)
+            except Exception as exc:  # noqa: BLE001 - the queue goes on being served
+                ended = f"failed: {exc}"
+                log.error("session failed", id=item.id, error=str(exc))
+            finally:
+                self.queue.finish(item, ended, run_dir)
+                self.hub.publish("finished", id=item.id, ended=ended, run=run_dir)
+                if ended != "done" and self.running_queue:
+                    self.stop_queue(f"{item.id} ended: {ended}")
+
+    def _run(self, item: Item) -> tuple[str, str | None]:
+        self.monitor.pause()
+        spec_file = self.state_dir / f"{item.id}.toml"
+        spec_file.write_text(item.spec.to_toml())
+        before = set(self.runs_root.glob("*"))
+        env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
+        with self._proc_lock:
+            self.proc = subprocess.Popen([sys.executable, "-m", "rishw", "run", str(spec_file), "--config",
+                                          str(self.chamber_file), "--out", str(self.runs_root), "--json"],
+                                         stdout=subprocess.PIPE, stderr=None, env=env, text=True)
+            if self._pending is not None:  # aborted while it was starting
+                self.proc.send_signal(self._pending)
+        self.hub.publish("started", id=item.id, name=item.spec.name, plan=item.spec.plan)
+        log.info("session started", id=item.id, name=item.spec.name, pid=self.proc.pid)
+        try:
+            run_dir = self._follow(before)
+            out, _ = self.proc.communicate()
+        finally:
+            code = self.proc.wait()
+            with self._proc_lock:
+                self.proc, self._pending = None, None
+            self.monitor.resume()
+        run_dir = run_dir or _new_run(self.runs_root, before)
+        summary = _summary(run_dir)
+        ended = self._ending or (summary or {}).get("ended") or f"failed: rishw run exited {code}"
+        if self._ending and summary and summary.get("ended") != "done":
+            ended = f"{self._ending} ({summary.get('ended')})"
+        return ended, str(run_dir) if run_dir else None
+
+    def _follow(self, before: set) -> Path | None:
+        """The run's live events from its files as they are flushed, until its process ends."""
+        run_dir, tails, last_angle = None, {}, 0.0
+        while self.proc.poll() is None:
+            time.sleep(FOLLOW_S)
+            run_dir = run_dir or _new_run(self.runs_root, before)
+            if run_dir is None:
+                continue
+            for stream in ("steps", "readings", "position", "events"):
+                tail = tails.setdefault(stream, _Tail(run_dir / f"{stream}.jsonl"))
+                new = tail.read()
+                if stream == "steps":
+                    for r in new:
+                        self.hub.publish("step", index=r.get("index"), angle_deg=r.get("angle_deg"),
+                                         latched_ns=r.get("latched_ns"))
+                elif stream == "readings" and new:
+                    values = [v for r in new for v in r["dbm"]]
+                    self.hub.publish("level", dbm=values[-1], min_dbm=min(values), angle_deg=last_angle)
+                elif stream == "position" and new:
+                    last_angle = new[-1]["angle_deg"]
+                    self.hub.publish("angle", angle_deg=last_angle)
+                elif stream == "events":
+                    for r in new:
+                        if r.get("level") in ("warning", "error", "critical") or r.get("event") in (
+                                "run started", "rotation started", "run ended"):
+                            self.hub.publish("log", **{k: v for k, v in r.items() if isinstance(v, (str, int, float))})
+        return run_dir
+
+
+class _Tail:
+    """The complete lines added to a JSON Lines file since the last read."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.offset = path, 0
+
+    def read(self) -> list[dict]:
+        try:
+            with self.path.open("rb") as f:
+                f.seek(self.offset)
+                data = f.read()
+        except FileNotFoundError:
+            return []
+        end = data.rfind(b"\n") + 1
+        self.offset += end
+        out = []
+        for line in data[:end].splitlines():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+        return out
+
+
+def _new_run(root: Path, before: set) -> Path | None:
+    new = [p for p in root.glob("*") if p not in before and (p / "events.jsonl").exists()]
+    return max(new) if new else None
+
+
+def _summary(run_dir: Path | None) -> dict | None:
+    if run_dir is None or not (run_dir / "summary.json").exists():
+        return None
+    return json.loads((run_dir / "summary.json").read_text())

@@ -1,0 +1,218 @@
+"""`rishw daemon` end to end against the emulated chamber: the API, the queue, abort and the
+emergency stop judged by the emulator's truth (its backdoor), validation, auth, SIGTERM."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from emulator_process import emulator
+from rishw.client import Client, DaemonError
+from rishw.emulators.backdoor import BackdoorClient
+
+SESSION = {"name": "daemon-test", "plan": "row-by-row", "from_deg": 0.0, "to_deg": 10.0, "speed_deg_s": 5.0,
+           "clock_history_s": 3.0}
+
+
+def _start_daemon(tmp: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "rishw", "daemon", "--emulated", "--socket", str(tmp / "d.sock"),
+                             "--runs", str(tmp / "runs"), *extra], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def _ready(proc: subprocess.Popen, sock: Path, timeout: float = 60.0) -> Client:
+    """Until the API answers and every instrument has been found (events of the daemon's own)."""
+    deadline = time.monotonic() + timeout
+    client = Client(socket=str(sock))
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()[1]
+        try:
+            status = client.status()
+            if all(s["connected"] for s in status["instruments"].values()):
+                return client
+        except DaemonError:
+            pass
+        time.sleep(0.1)
+    raise AssertionError(f"the daemon was not ready within {timeout:g} s")
+
+
+def _stop(proc: subprocess.Popen) -> str:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.communicate(timeout=30)[1]
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.communicate()[1]
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("daemon")
+    proc = _start_daemon(tmp)
+    try:
+        client = _ready(proc, tmp / "d.sock")
+        with BackdoorClient(client.status()["emulated"]["backdoor"]) as backdoor:
+            yield client, backdoor, tmp, proc
+        client.close()
+    finally:
+        _stop(proc)
+
+
+def _turning(client: Client, backdoor, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if backdoor.call("turntable")["velocity_deg_s"] > 4.0:
+            return
+        assert client.queue()["running"] is not None or client.history(), "the session never started"
+        time.sleep(0.02)
+    raise AssertionError("the session never started turning")
+
+
+def test_the_unix_socket_is_private(daemon):
+    _, _, tmp, _ = daemon
+    assert stat.S_IMODE(os.stat(tmp / "d.sock").st_mode) == 0o600
+
+
+def test_a_submitted_session_runs_and_is_in_the_history(daemon):
+    client, backdoor, tmp, _ = daemon
+    item = client.submit(session=SESSION)
+    assert client.queue()["items"][0]["id"] == item["id"] and client.queue()["state"] == "stopped"
+    client.start()
+    done = client.wait(item["id"], timeout_s=120)
+    assert done["ended"] == "done", done
+    name = Path(done["run"]).name
+    run = client.run(name)
+    assert run["finished"] and run["summary"]["steps_latched"] == 16 and run["summary"]["collapse_events"] == 0
+    assert "summary.json" in run["files"]
+    assert client.http.get(f"/runs/{name}/summary.json").json()["ended"] == "done"
+    assert not backdoor.call("turntable")["moving"]
+    assert client.queue()["state"] == "running" and not client.queue()["items"]
+    client.stop()
+
+
+@pytest.mark.parametrize("how", ["abort", "estop"])
+def test_abort_and_emergency_stop_mid_run_stop_the_table(daemon, how):
+    client, backdoor, _, _ = daemon
+    item = client.submit(session=SESSION | {"to_deg": 60.0})
+    client.start()
+    _turning(client, backdoor)
+    t0 = time.monotonic()
+    answer = getattr(client, how)()
+    done = client.wait(item["id"], timeout_s=60)
+    stopped_s = time.monotonic() - t0
+    assert not backdoor.call("turntable")["moving"], "the emulator's truth: the table stands"
+    assert client.queue()["state"] == "stopped"
+    if how == "abort":
+        assert answer == {"aborted": True} and done["ended"].startswith("aborted"), done
+    else:
+        assert done["ended"].startswith("emergency stop") and "quick stop" in answer["how"], (answer, done)
+        assert answer["elapsed_s"] < 2.0
+    run = client.run(Path(done["run"]).name)
+    assert run["finished"], "the run's files are complete"
+    assert stopped_s < 30
+
+
+def test_bad_submissions_get_one_clear_4xx_and_nothing_is_queued(daemon):
+    client, _, _, _ = daemon
+    cases = [({"preset": "no-such"}, 422, "no such preset"),
+             ({"session": SESSION | {"speed": 3}}, 422, "unknown key 'speed'"),
+             ({"session": SESSION | {"plan": "zigzag"}}, 422, "plan"),
+             ({"session": SESSION | {"to_deg": 5000.0}}, 422, "to_deg"),
+             ({"toml": "plan = "}, 422, "not valid TOML"),
+             ({"preset": "paper-direct", "toml": "x"}, 422, "exactly one")]
+    for body, status, text in cases:
+        with pytest.raises(DaemonError) as err:
+            client.submit(**body)
+        assert err.value.status == status and text in str(err.value), (body, str(err.value))
+    r = client.http.post("/queue", content=b"{not json", headers={"content-type": "application/json"})
+    assert r.status_code == 400 and "JSON" in r.json()["error"]
+    r = client.http.post("/queue", content=b" " * (300 * 1024), headers={"content-type": "application/json"})
+    assert r.status_code == 413
+    assert client.http.get("/runs/..%2F..%2Fetc").status_code == 404
+    assert client.http.get("/openapi.json").json()["info"]["title"] == "rishw daemon"
+    assert client.queue()["items"] == []
+
+
+def test_the_soft_limits_are_checked_at_submission(daemon):
+    client, _, _, _ = daemon
+    limits = client.status()["instruments"]["turntable"]["limits"]
+    with pytest.raises(DaemonError) as err:
+        client.submit(session=SESSION | {"to_deg": limits["max_deg"]})
+    assert err.value.status == 422 and "soft limits" in str(err.value)
+
+
+def test_tcp_needs_the_token_and_loopback(tmp_path):
+    token = tmp_path / "token"
+    token.write_text("s3cret-token-0123456789\n")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = subprocess.run([sys.executable, "-m", "rishw", "daemon", "--emulated", "--listen", f"0.0.0.0:{port}",
+                          "--token-file", str(token)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "not a loopback address" in out.stderr and "Traceback" not in out.stderr
+    proc = _start_daemon(tmp_path, "--listen", f"127.0.0.1:{port}", "--token-file", str(token))
+    try:
+        _ready(proc, tmp_path / "d.sock")
+        url = f"http://127.0.0.1:{port}"
+        assert httpx.get(f"{url}/status").status_code == 401
+        assert httpx.get(f"{url}/status", headers={"Authorization": "Bearer wrong"}).status_code == 401
+        with Client(url=url, token="s3cret-token-0123456789") as c:
+            assert c.status()["healthy"]
+    finally:
+        _stop(proc)
+
+
+def test_sigterm_mid_run_stops_the_table_completes_the_run_and_exits_0(tmp_path):
+    """Against a chamber started apart (as a real one is), so its truth outlives the daemon."""
+    config = tmp_path / "chamber.toml"
+    with emulator("--chamber-config", str(config)) as (ep, _), BackdoorClient(ep["backdoor"]) as backdoor:
+        proc = subprocess.Popen([sys.executable, "-m", "rishw", "daemon", "--config", str(config), "--socket",
+                                 str(tmp_path / "d.sock"), "--runs", str(tmp_path / "runs")],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            client = _ready(proc, tmp_path / "d.sock")
+            client.submit(session=SESSION | {"to_deg": 60.0})
+            client.start()
+            _turning(client, backdoor)
+            t0 = time.monotonic()
+            proc.send_signal(signal.SIGTERM)
+            err = proc.communicate(timeout=30)[1]
+            assert proc.returncode == 0, err
+            assert time.monotonic() - t0 < 5.0
+            assert not backdoor.call("turntable")["moving"]
+        finally:
+            _stop(proc)
+    (run,) = [p for p in (tmp_path / "runs").iterdir() if p.is_dir()]
+    assert (run / "summary.json").exists(), "the run's files are complete"
+    assert not (tmp_path / "d.sock").exists()
+
+
+def test_the_client_commands(daemon, tmp_path):
+    _, _, tmp, _ = daemon
+    sock = str(tmp / "d.sock")
+
+    def rishw(*args):
+        return subprocess.run([sys.executable, "-m", "rishw", *args], capture_output=True, text=True, timeout=60)
+    out = rishw("status", "--socket", sock, "--json")
+    assert out.returncode == 0 and json.loads(out.stdout)["healthy"]
+    session = tmp_path / "s.toml"
+    session.write_text('plan = "row-by-row"\nspeed = 3\n')
+    out = rishw("submit", str(session), "--socket", sock)
+    assert out.returncode == 2 and "unknown key 'speed'" in out.stderr and "Traceback" not in out.stderr
+    out = rishw("submit", "paper-direct", "--socket", sock)
+    assert out.returncode == 0 and out.stdout.startswith("queued q")
+    out = rishw("queue", "clear", "--socket", sock, "--json")
+    assert out.returncode == 0 and json.loads(out.stdout)["removed"] == 1
+    out = rishw("status", "--socket", str(tmp_path / "none.sock"))
+    assert out.returncode == 2 and "is it running?" in out.stderr and "Traceback" not in out.stderr
