@@ -173,9 +173,9 @@ class Worker:
             self.monitor.resume()
         run_dir = run_dir or _new_run(self.runs_root, before)
         summary = _summary(run_dir)
-        ended = self._ending or (summary or {}).get("ended") or f"failed: rishw run exited {code}"
-        if self._ending and summary and summary.get("ended") != "done":
-            ended = f"{self._ending} ({summary.get('ended')})"
+        ended = (summary or {}).get("ended") or f"failed: rishw run exited {code}"
+        if self._ending:  # the daemon's reason first, the run's own when it says more
+            ended = self._ending if ended in ("done", self._ending) else f"{self._ending} ({ended})"
         return ended, str(run_dir) if run_dir else None
 
     def _follow(self, before: set) -> Path | None:
