@@ -34,7 +34,8 @@ from rishw.session.host_timing import HostTimedSteps
 from rishw.session.instruments import Instruments
 from rishw.session.spec import SessionSpec
 from rishw.session.steps import StepRecord, step_records
-from rishw.store import RunWriter, read_run, read_stream, write_hdf5
+from rishw.session.finalize import finalize_apart
+from rishw.store import RunWriter, read_stream
 
 log = structlog.get_logger("rishw.session")
 
@@ -238,10 +239,10 @@ class Run:
             log.info("run ended", ended=ended, run=str(self.writer.path))
             logs.remove_sink(sink)
             self.writer.close()
-        try:
-            write_hdf5(self.writer.path, read_run(self.writer.path))
-        except Exception as exc:  # noqa: BLE001 - the JSON files hold everything already
-            log.error("run.h5 not written", error=str(exc))
+        title = f"{self.spec.name}: {self.spec.plan}, {self.spec.sync}-synchronised, {self.spec.timing} timing ({ended})"
+        failed = finalize_apart(self.writer.path, self.cfg.link.offset_db(self.cfg.surface), title)
+        if failed:  # the JSON files hold everything already
+            log.error("level.png and run.h5 not written", error=failed)
         return RunResult(self.writer.path, summary)
 
     def _emergency_stop(self) -> bool:
@@ -284,12 +285,6 @@ class Run:
         summary["dead_time_ms"] = _dead_time_ms(t_ns, acq.period_s) if acq is not None else None
         summary["steps_detail"] = steps
         writer.write_json("summary.json", summary)
-        if len(t_ns):
-            try:
-                analysis.figure(writer.path / "level.png", samples, steps, f"{self.spec.name}: {self.spec.plan}, "
-                                f"{self.spec.sync}-synchronised, {self.spec.timing} timing ({ended})")
-            except Exception as exc:  # noqa: BLE001 - a figure never costs the data
-                log.error("level.png not written", error=str(exc))
         return summary
 
     def _write_metadata(self) -> None:
