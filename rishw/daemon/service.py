@@ -53,9 +53,8 @@ def notify(message: str) -> None:
 
 
 class Daemon:
-    def __init__(self, config_path: str | None, runs_root: Path, emulated_endpoints: dict | None,
-                 chamber_file: Path, state_dir: Path) -> None:
-        self.config_path = config_path
+    def __init__(self, runs_root: Path, emulated_endpoints: dict | None, chamber_file: Path,
+                 state_dir: Path) -> None:
         self.runs_root = runs_root
         self.emulated = emulated_endpoints
         self.chamber_file = chamber_file
@@ -151,11 +150,7 @@ def tcp_listener(listen: str, allow_remote: bool) -> socket.socket:
 
 
 class _Server(uvicorn.Server):
-    """uvicorn's server with our signals: the session is ended safely before the server stops."""
-
-    def __init__(self, config, daemon: Daemon) -> None:
-        super().__init__(config)
-        self.daemon = daemon
+    """uvicorn's server without its signal handlers: ours end the session safely first."""
 
     def install_signal_handlers(self) -> None:  # uvicorn < 0.29
         pass
@@ -208,7 +203,7 @@ def serve(daemon: Daemon, listeners: list[tuple[socket.socket, str | None]]) -> 
         for sock, token in listeners:
             cfg = uvicorn.Config(make_app(daemon, token), log_config=None, access_log=False,
                                  timeout_graceful_shutdown=1, lifespan="off")
-            servers.append(_Server(cfg, daemon))
+            servers.append(_Server(cfg))
         tasks = [asyncio.create_task(s.serve(sockets=[sock])) for s, (sock, _) in zip(servers, listeners)]
         while not all(s.started for s in servers):
             if any(t.done() for t in tasks):
@@ -223,10 +218,6 @@ def serve(daemon: Daemon, listeners: list[tuple[socket.socket, str | None]]) -> 
 def _close_then(daemon: Daemon, loop, stop: asyncio.Event) -> None:
     daemon.close()
     loop.call_soon_threadsafe(stop.set)
-
-
-def state_dir() -> Path:
-    return Path(tempfile.mkdtemp(prefix="rishw-daemon-"))
 
 
 def run_daemon(config_path: str | None, emulated: bool, socket_path: str | None, listen: str | None,
@@ -245,7 +236,7 @@ def run_daemon(config_path: str | None, emulated: bool, socket_path: str | None,
             raise ConfigError(f"--token-file {token_file}: the token must be 16 characters or more")
     listeners = []
     with ExitStack() as stack:
-        work = state_dir()
+        work = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rishw-daemon-")))
         unix_path = os.path.abspath(socket_path or "rishw.sock") if socket_path or not listen else None
         if unix_path:
             listeners.append((unix_listener(unix_path), None))
@@ -260,7 +251,7 @@ def run_daemon(config_path: str | None, emulated: bool, socket_path: str | None,
                 raise ConfigError("give --config chamber.toml (its [ris], [turntable] and [powermeter]) or --emulated")
             chamber_file = Path(config_path).resolve()
             configuration.load(chamber_file)  # a bad config is one line now, not at the first session
-        daemon = Daemon(config_path, runs_root.resolve(), endpoints, chamber_file, work)
+        daemon = Daemon(runs_root.resolve(), endpoints, chamber_file, work)
         daemon.start()
         try:
             return serve(daemon, listeners)

@@ -28,7 +28,6 @@ from rishw.interrupts import ESTOP
 
 log = structlog.get_logger("rishw.daemon")
 
-ABORT_WAIT_S = 20.0  # an aborted run stops the table and writes its files within this
 ESTOP_WAIT_S = 2.0
 FOLLOW_S = 0.1
 
@@ -98,12 +97,6 @@ class Worker:
             how = "the run's process killed: the drive's heartbeat consumer stops the table"
         log.critical("emergency stop", how=how, elapsed_s=round(time.monotonic() - t0, 3))
         return {"session": "ended", "how": how, "elapsed_s": time.monotonic() - t0}
-
-    def wait_idle(self, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while self.proc is not None and time.monotonic() < deadline:
-            time.sleep(0.05)
-        return self.proc is None
 
     def close(self, timeout_s: float = 4.0) -> None:
         """Abort what runs (turntable stopped, run files complete) and end the worker."""
