@@ -321,3 +321,21 @@ def test_config_values_of_the_wrong_type_are_one_line(chamber, capsys, tmp_path)
         assert main(["turntable", "--config", str(config), "status"]) == 2
         err = capsys.readouterr().err
         assert words in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_opening_the_drive_never_resumes_the_last_velocity(chamber):
+    """A run at 5 deg/s, stopped and closed (the drive keeps its target velocity, as a real one
+    does): the next open enables the drive halted, and the table stays still until commanded."""
+    endpoints, backdoor = chamber
+    with can_turntable(endpoints) as tt:
+        tt.run(5.0)
+        wait_until(lambda: backdoor.call("turntable")["velocity_deg_s"] > 4.5, 10, "the run did not start")
+        tt.stop()
+    with can_turntable(endpoints) as tt:
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            assert not backdoor.call("turntable")["moving"], "opening the drive resumed the last velocity"
+            time.sleep(0.02)
+        tt.move_to(1.0, 5.0)  # and it still obeys commands
+        tt.wait_until_stopped(10)
+        assert abs(backdoor.call("turntable")["position_deg"] - 1.0) < 0.05

@@ -228,7 +228,10 @@ class Cia402Turntable(Turntable):
         if not (self._heartbeat_on and self._get(p.CONSUMER_HEARTBEAT, 1) >> 16 == HOST_NODE_ID):
             raise TurntableError(f"{self.name}: the drive is not supervised by our heartbeat; not enabling")
         steps = {"SWITCH ON DISABLED": (0x06, "READY TO SWITCH ON"), "READY TO SWITCH ON": (0x07, "SWITCHED ON"),
-                 "SWITCHED ON": (0x0F, "OPERATION ENABLED"), "QUICK STOP ACTIVE": (0x00, "SWITCH ON DISABLED"),
+                 # halted: the drive keeps its last target velocity, and enabling without the halt
+                 # bit would resume it (a run's 5 deg/s, reopened after a stop, turned again)
+                 "SWITCHED ON": (0x0F | p.CW_HALT, "OPERATION ENABLED"),
+                 "QUICK STOP ACTIVE": (0x00, "SWITCH ON DISABLED"),
                  "NOT READY TO SWITCH ON": (0x00, "SWITCH ON DISABLED")}
         for _ in range(6):
             state = p.state_of(self._get(p.STATUSWORD))
