@@ -117,7 +117,8 @@ def test_abort_and_emergency_stop_mid_run_stop_the_table(daemon, how):
         assert answer == {"aborted": True} and done["ended"].startswith("aborted"), done
     else:
         assert done["ended"].startswith("emergency stop") and "quick stop" in answer["how"], (answer, done)
-        assert answer["elapsed_s"] < 2.0
+        assert answer["elapsed_s"] < 5.0
+    assert done["run"], done
     run = client.run(Path(done["run"]).name)
     assert run["finished"], "the run's files are complete"
     assert stopped_s < 30

@@ -4,8 +4,8 @@ The run's process is exactly what `rishw run` is, so a service around it costs t
 nothing, and a crash of the run never takes the queue with it (bluesky-queueserver's worker).
 Abort is SIGINT to that process (its `finally` stops the turntable, cancels the timed latches,
 closes the run files); the emergency stop is SIGUSR1 (a quick stop on the drive), and if the
-process does not end within ESTOP_WAIT_S it is killed, and the drive's heartbeat consumer
-stops the table. The run directory is followed as it is written, for the live events.
+run neither confirms the stop nor ends within ESTOP_WAIT_S it is killed, and the drive's
+heartbeat consumer stops the table. The run directory is followed as it is written, for the live events.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from rishw.interrupts import ESTOP
 
 log = structlog.get_logger("rishw.daemon")
 
-ESTOP_WAIT_S = 2.0
+ESTOP_WAIT_S = 5.0  # for the run to confirm the stop (its log, flushed every 0.25 s) or to end
 FOLLOW_S = 0.1
 
 
@@ -43,6 +43,7 @@ class Worker:
         self._ending: str | None = None  # why the daemon ended the current run ("aborted", ...)
         self._pending: int | None = None  # the signal for a run aborted while its process starts
         self._proc_lock = threading.Lock()
+        self._table_stopped = threading.Event()  # the run's log says the turntable stopped
         self._closed = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="session-worker", daemon=True)
 
@@ -89,12 +90,15 @@ class Worker:
         if not self.abort("emergency stop", ESTOP):
             return {"session": None, "note": "no session was running: the daemon commands no motion; a turntable "
                                              "moved by another program is stopped there or by the hardware stop"}
-        try:
-            proc.wait(ESTOP_WAIT_S)
-            how = "quick stop by the run's process"
-        except subprocess.TimeoutExpired:
+        deadline = t0 + ESTOP_WAIT_S
+        while proc.poll() is None and not self._table_stopped.is_set() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        if proc.poll() is None and not self._table_stopped.is_set():
             proc.kill()
             how = "the run's process killed: the drive's heartbeat consumer stops the table"
+        else:
+            how = "quick stop by the run's process" + (", confirmed by its stream" if self._table_stopped.is_set()
+                                                      else "")
         log.critical("emergency stop", how=how, elapsed_s=round(time.monotonic() - t0, 3))
         return {"session": "ended", "how": how, "elapsed_s": time.monotonic() - t0}
 
@@ -123,6 +127,7 @@ class Worker:
             return None
         with self._proc_lock:
             self._ending, self._pending = None, None
+            self._table_stopped.clear()
         return self.queue.take()
 
     def _loop(self) -> None:
@@ -194,6 +199,8 @@ class Worker:
                     self.hub.publish("angle", angle_deg=last_angle)
                 elif stream == "events":
                     for r in new:
+                        if r.get("event") == "turntable stopped" and "why" in r:  # the run's own stop, confirmed
+                            self._table_stopped.set()
                         if r.get("level") in ("warning", "error", "critical") or r.get("event") in (
                                 "run started", "rotation started", "run ended"):
                             self.hub.publish("log", **{k: v for k, v in r.items() if isinstance(v, (str, int, float))})

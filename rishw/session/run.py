@@ -68,21 +68,21 @@ class Run:
     # ------------------------------------------------------------------ the whole run
     def execute(self) -> RunResult:
         self.plan = self._check()
-        writer = self.writer = RunWriter(self.runs_root, self.spec.name)
-        sink = lambda event: writer.append("events", event)  # noqa: E731
-        logs.ensure_sinks_fed()
-        logs.add_sink(sink)
         fit = AngleFit(self.spec.speed_deg_s)
         listener = self._position_listener(fit)
-        ended, moved = "done", False
-        try:
+        writer = self.writer = RunWriter(self.runs_root, self.spec.name)
+        ended, moved, sink = "done", False, None
+        try:  # from the moment the run directory exists: a signal now still ends it with a summary
+            sink = lambda event: writer.append("events", event)  # noqa: E731
+            logs.ensure_sinks_fed()
+            logs.add_sink(sink)
             self.progress(title=self.spec.name, phase="preparing", step=-1, angle_deg=None, level_dbm=None)
             self._write_metadata()
             log.info("run started", run=str(writer.path), plan=self.spec.plan, sync=self.spec.sync,
                      timing=self.spec.timing, steps=len(self.steps))
+            moved = True  # the pre-roll move is a move: stopped on every path from here
             self._prepare()
             self.turntable.add_listener(listener)
-            moved = True
             self._kickoff()
             self._complete(fit)
         except Interrupted as exc:
@@ -237,7 +237,8 @@ class Run:
             summary = self._write_results(ended)
         finally:
             log.info("run ended", ended=ended, run=str(self.writer.path))
-            logs.remove_sink(sink)
+            if sink is not None:
+                logs.remove_sink(sink)
             self.writer.close()
         title = f"{self.spec.name}: {self.spec.plan}, {self.spec.sync}-synchronised, {self.spec.timing} timing ({ended})"
         failed = finalize_apart(self.writer.path, self.cfg.link.offset_db(self.cfg.surface), title)
