@@ -30,7 +30,7 @@ def chamber():
 def can_turntable(endpoints, channel_key="channel_tcp", **kwargs):
     """By the adapter's socket endpoint: the emulator's pty is delivered by a kernel worker that a
     busy host delays by hundreds of ms (false heartbeat trips, docs/turntable.md); one test below
-    goes over the pty, as a USB adapter's serial port."""
+    reads the drive over the pty, as a USB adapter's serial port."""
     can = endpoints["turntable_can"]
     return Cia402Turntable(can[channel_key], bitrate=can["bitrate"], node_id=can["node_id"],
                            counts_per_deg=can["counts_per_deg"], **kwargs)
@@ -77,9 +77,19 @@ def check_move_against_model(tt, start_deg: float, stop_deg: float, speed: float
     return samples
 
 
+def test_cia402_over_the_pty_as_a_usb_adapters_serial_port(chamber):
+    """The slcan adapter's pty, read only: nothing here waits on a heartbeat, which a busy host's
+    pty worker delays (a move over the pty tripped the drive's consumer under two CPU hogs)."""
+    endpoints, backdoor = chamber
+    with can_turntable(endpoints, "channel", enable=False) as tt:
+        status = tt.status()
+        assert status.state == backdoor.call("drive")["state"]
+        assert status.angle_deg == pytest.approx(backdoor.call("turntable")["position_deg"], abs=1e-3)
+
+
 def test_cia402_operation_enabled_and_move(chamber):
     endpoints, backdoor = chamber
-    with can_turntable(endpoints, "channel") as tt:
+    with can_turntable(endpoints) as tt:
         assert tt.status().state == "OPERATION ENABLED"
         assert backdoor.call("drive")["state"] == "OPERATION ENABLED"
         samples = check_move_against_model(tt, 0.0, 10.0, 10.0, tolerance_deg=0.1)
