@@ -113,8 +113,7 @@ class World:
         self._wait_for_switches(end_ns)
         with self.lock:
             horizon_ns = round(self._state.horizon_s * 1e9)
-            switches = np.round(np.array(self._state.switches_between((start_ns - horizon_ns) / 1e9,
-                                                                      end_ns / 1e9)) * 1e9).astype(np.int64)
+            switches = np.round(self._state.switches_near(start_ns / 1e9, end_ns / 1e9)[1] * 1e9).astype(np.int64)
             grid = np.unique(np.concatenate([np.arange(a, b, step_ns) for a, b in
                                              _merged(switches, horizon_ns, start_ns, end_ns)] + [switches - 1]))
             unsettled = ~self._state.settled_many(grid / 1e9)

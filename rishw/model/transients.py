@@ -116,11 +116,6 @@ class SurfaceState:
         window = np.asarray(self._times[lo:max(hi, lo + 1)])
         return lo + np.maximum(np.searchsorted(window, times_s, side="right") - 1, 0)
 
-    def switches_between(self, t0_s: float, t1_s: float) -> list[float]:
-        """The instants of the switches that changed an element, from t0_s to t1_s."""
-        lo, hi = bisect.bisect_left(self._times, t0_s), bisect.bisect_right(self._times, t1_s)
-        return [self._times[j] for j in range(max(lo, 1), hi) if self._flips[j]]
-
     def table_at(self, t_s: float) -> np.ndarray:
         return self._tables[self._index(t_s)]
 
@@ -142,7 +137,7 @@ class SurfaceState:
         """Complex reflection of every element at t_s, transients included."""
         return self.weights_many(np.array([t_s]))[0]
 
-    def _switches_near(self, t0_s: float, t1_s: float):
+    def switches_near(self, t0_s: float, t1_s: float):
         """The switches that changed an element and can disturb t0_s .. t1_s: index, instant, flips."""
         lo = max(1, bisect.bisect_left(self._times, t0_s - self.horizon_s))
         js = [j for j in range(lo, bisect.bisect_right(self._times, t1_s)) if self._flips[j]]
@@ -160,7 +155,7 @@ class SurfaceState:
         if not m.enabled or not len(times_s) or len(self._times) < 2:
             return droop, moving
         t_min = float(times_s.min())
-        js, tj, fj = self._switches_near(t_min, float(times_s.max()))
+        js, tj, fj = self.switches_near(t_min, float(times_s.max()))
         if not len(js):
             return droop, moving
         last = np.searchsorted(tj, times_s, side="right") - 1  # the newest switch at or before each
