@@ -154,6 +154,11 @@ HOST = textwrap.dedent("""
     tt.run(10.0)
     tt.wait_for(lambda s: s.angle_deg > 1.0, timeout=5)
     print("running", flush=True)
+    sys.stdin.readline()
+    deadline = time.monotonic() + 2  # what the link told meanwhile, read
+    while tt.lost is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    print(tt.lost, flush=True)
     sys.stdin.read()
 """)
 
@@ -184,6 +189,34 @@ def test_killed_host_stops_the_drive_within_its_consumer_time(chamber, lose_link
     finally:
         if host.poll() is None:
             host.kill()
+
+
+def test_a_frozen_host_stops_the_drive_after_its_host_timeout(chamber):
+    """A host process stopped (SIGSTOP: frozen, as by a debugger or a swap storm) keeps its CAN
+    link process sending the heartbeat for host_timeout_ms (1 s: a Python host starved that long
+    is tolerated), then the link silences it and the drive's consumer stops the drive; the host,
+    running again, is told why."""
+    endpoints, backdoor = chamber
+    can = endpoints["turntable_can"]
+    host = subprocess.Popen([sys.executable, "-c", HOST, can["channel_tcp"], str(can["node_id"]), str(can["counts_per_deg"]),
+                             endpoints["backdoor"], "0"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert host.stdout.readline().strip() == "running"
+        os.kill(host.pid, signal.SIGSTOP)
+        frozen = time.monotonic_ns()
+        while (state := backdoor.call("turntable"))["velocity_deg_s"] != 0:
+            assert state["host_ns"] - frozen < 3e9, "the drive kept turning"
+            time.sleep(0.01)
+        stopped_after_ms = (state["host_ns"] - frozen) / 1e6
+        assert 1000 + 400 - 100 <= stopped_after_ms <= 1000 + 400 + 500, f"stopped {stopped_after_ms:.0f} ms after"
+        assert backdoor.call("drive")["error_code"] == 0x8130
+        os.kill(host.pid, signal.SIGCONT)
+        host.stdin.write("report\n")
+        host.stdin.flush()
+        assert "keepalive missing" in host.stdout.readline()
+    finally:
+        host.kill()
+        host.wait()
 
 
 def test_lost_can_frames_recover_or_fail_clearly(chamber):

@@ -45,9 +45,9 @@ def wait_until(predicate, timeout: float, what: str):
         time.sleep(0.01)
 
 
-def rishw_process(*args: str) -> subprocess.Popen:
+def rishw_process(*args: str, **popen) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "rishw", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"}, **popen)
 
 
 # ---------------------------------------------------------------------- faults are reported, not cleared
@@ -127,14 +127,16 @@ def test_a_jog_that_stops_at_a_soft_limit_says_so(chamber, capsys, tmp_path):
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP], ids=lambda s: s.name)
 @pytest.mark.parametrize("kind", ["can", "serial"])
 def test_every_signal_stops_a_jog(chamber, kind, signum):
+    """The signal goes to the whole process group, as a terminal's Ctrl-C or a service manager's
+    stop sends it: the CAN link process (rishw.realtime.can_link) outlives it so the stop goes out."""
     endpoints, backdoor = chamber
     link = can_cli(endpoints) if kind == "can" else ["turntable", "--serial", endpoints["turntable_serial"]]
-    proc = rishw_process(*link, "jog", "--velocity", "5")
+    proc = rishw_process(*link, "jog", "--velocity", "5", start_new_session=True)
     try:
         wait_until(lambda: backdoor.call("turntable")["velocity_deg_s"] > 4.5 or proc.poll() is not None, 10,
                    "the jog did not start")
         assert proc.poll() is None, proc.stderr.read()
-        proc.send_signal(signum)
+        os.killpg(proc.pid, signum)
         proc.wait(timeout=10)
         err = proc.stderr.read()
         assert proc.returncode == 128 + signum, err
@@ -167,6 +169,49 @@ def test_unplugged_can_adapter_mid_move_is_one_clear_error_and_the_drive_stops(c
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_a_host_starved_of_its_interpreter_does_not_stop_the_drive(chamber):
+    """SYNC and the heartbeat come from the CAN link process: this process keeping the GIL from
+    its own threads for 0.55 s (beyond the drive's 400 ms consumer time, which stopped the drive
+    when they were threads of the session's process) changes nothing on the drive, and the
+    samples of that time keep the instants of their SYNCs."""
+    endpoints, backdoor = chamber
+    with can_turntable(endpoints) as tt:
+        tt.run(10)
+        tt.wait_for(lambda s: s.angle_deg > 1.0, timeout=5)
+        samples = []
+        tt.add_listener(samples.append)
+        time.sleep(0.1)
+        interval = sys.getswitchinterval()
+        sys.setswitchinterval(5.0)  # no other thread of this process runs until this one waits
+        try:
+            end = time.monotonic() + 0.55
+            while time.monotonic() < end:
+                pass
+        finally:
+            sys.setswitchinterval(interval)
+        time.sleep(0.3)
+        tt.remove_listener(samples.append)
+        assert tt.lost is None
+        assert backdoor.call("turntable")["velocity_deg_s"] > 9 and backdoor.call("drive")["error_code"] == 0
+        gaps_ms = [(b.t_ns - a.t_ns) / 1e6 for a, b in zip(samples, samples[1:])]
+        assert sum(gaps_ms) > 900 and max(gaps_ms) < 3 * tt.sync_period_s * 1000, max(gaps_ms)
+        tt.stop()
+
+
+def test_a_dead_can_link_process_is_a_lost_link_and_the_drive_stops(chamber):
+    endpoints, backdoor = chamber
+    with can_turntable(endpoints) as tt:
+        tt.run(10)
+        tt.wait_for(lambda s: s.angle_deg > 1.0, timeout=5)
+        os.kill(tt._link._proc.pid, signal.SIGKILL)
+        wait_until(lambda: tt.lost, 1, "the link process's end not noticed")
+        assert "CAN link process ended" in tt.lost, tt.lost
+        wait_until(lambda: backdoor.call("turntable")["velocity_deg_s"] == 0, 1, "the drive kept turning")
+        assert backdoor.call("drive")["error_code"] == 0x8130
+        with pytest.raises(TurntableError, match="link lost"):
+            tt.run(5)
 
 
 def test_every_wait_on_a_dead_can_link_ends_within_a_second(chamber):

@@ -11,11 +11,11 @@ from rishw.errors import ConfigError
 NUMBER_KEYS = ("min_deg", "max_deg", "max_speed_deg_s", "counts_per_deg", "gear_ratio", "sync_period_s",
                "standstill_deg_s")
 INT_KEYS = ("bitrate", "node_id", "baud", "heartbeat_ms", "consumer_ms", "drive_heartbeat_ms", "drive_timeout_ms",
-            "sample_time_index")
+            "host_timeout_ms", "sample_time_index")
 STRING_KEYS = ("kind", "channel", "interface", "port")
 COMMON_KEYS = ("min_deg", "max_deg", "max_speed_deg_s", "standstill_deg_s")
 CAN_KEYS = ("sync_period_s", "heartbeat_ms", "consumer_ms", "drive_heartbeat_ms", "drive_timeout_ms",
-            "sample_time_index", "gear_ratio")
+            "host_timeout_ms", "sample_time_index", "gear_ratio")
 
 
 def checked(section: dict, sources: dict) -> dict:
