@@ -4,6 +4,8 @@ Every fault is survived: the driver recovers or raises a clear error, and the su
 ends in a state the host did not command without the host knowing.
 """
 
+import time
+
 import numpy as np
 import pytest
 
@@ -253,3 +255,22 @@ def test_clock_sync_survives_a_link_faster_than_its_baud():
     """A USB-CDC device ignores the baud: the wire time the host assumes is too long."""
     with emulator("--baud", "1000000") as (endpoints, _), RisController(endpoints["ris"], 115200) as ris:
         assert ris.sync_clock(16).samples == 16, "no reading held back as impossible"
+
+
+def test_the_clock_keeper_counts_only_the_history_a_fit_keeps(chamber):
+    """A host-timed run holds the port for minutes, longer than the clock history's window:
+    what came before is no history any more, so the next device-timed run waits for a new one
+    (and the keeper's first exchange after it asks for the two replies a fit needs)."""
+    from rishw.drivers.clock_keeper import ClockKeeper
+    from rishw.drivers.clock_sync import ClockHistory
+
+    endpoints, _ = chamber
+    with RisController(endpoints["ris_tcp"]) as ris:
+        ris.clock_history = ClockHistory(window_s=1.0)  # the session's is 60 s
+        with ClockKeeper(ris) as keeper:
+            keeper.wait_ready(0.5, 10)
+            with keeper.port_lock:  # as the step process's run does
+                time.sleep(1.5)
+                assert keeper.history_s == 0.0
+            keeper.wait_ready(0.3, 10)
+            assert keeper.error is None and 0.3 <= keeper.history_s < 0.8

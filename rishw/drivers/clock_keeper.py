@@ -49,9 +49,16 @@ class ClockKeeper:
     def fit(self) -> ClockFit | None:
         return self.ris.clock
 
+    def _recent(self) -> list:
+        """The round trips the next fit keeps: a host-timed run holds the port for minutes, and
+        what came before it is older than the history's window."""
+        history = self.ris.clock_history
+        since = time.monotonic_ns() - history.window_ns
+        return [s for s in list(history.samples) if s[0] >= since]  # list(): one step, while the keeper appends
+
     @property
     def history_s(self) -> float:
-        samples = self.ris.clock_history.samples
+        samples = self._recent()
         return (samples[-1][0] - samples[0][0]) / 1e9 if len(samples) >= 2 else 0.0
 
     def _keep(self) -> None:
@@ -59,7 +66,7 @@ class ClockKeeper:
         while not self._stop.is_set():
             try:
                 with self.port_lock:
-                    self.ris.sync_clock(1 if len(self.ris.clock_history.samples) >= 2 else 2)  # a fit needs two
+                    self.ris.sync_clock(1 if len(self._recent()) >= 2 else 2)  # a fit needs two
                 self.error = None
             except Exception as exc:  # noqa: BLE001 - a lost port too: reported once, retried, never a dead thread
                 text = str(exc) if isinstance(exc, RisError) else f"{type(exc).__name__}: {exc}"

@@ -72,7 +72,7 @@ class SessionSpec:
         if self.switch_deg is not None:
             number("switch_deg", self.from_deg, self.to_deg)
             if self.plan != "direct":
-                raise ConfigError(f"session switch_deg: only the direct plan has one switch; "
+                raise ConfigError("session switch_deg: only the direct plan has one switch; "
                                   f"remove it or use plan = \"direct\"")
 
     @property
