@@ -18,6 +18,9 @@ from rishw.drivers.clock_sync import ClockFit
 from rishw.drivers.ris import RisController, RisError
 
 log = structlog.get_logger("rishw.clock")
+# the fit of 60 s of history holds the GIL for milliseconds; four a second keep it fresh (a line:
+# it extrapolates), twenty a second, under the port lock, delayed 5 ms bookings by tens of ms
+FIT_EVERY = 5
 
 
 class ClockKeeper:
@@ -63,10 +66,14 @@ class ClockKeeper:
 
     def _keep(self) -> None:
         next_at = time.monotonic()
+        exchanges = 0
         while not self._stop.is_set():
             try:
                 with self.port_lock:
-                    self.ris.sync_clock(1 if len(self._recent()) >= 2 else 2)  # a fit needs two
+                    self.ris.exchange_time(1 if len(self._recent()) >= 2 else 2)  # a fit needs two
+                exchanges += 1
+                if self.ris.clock is None or exchanges % FIT_EVERY == 0 or self.error:
+                    self.ris.refit_clock()  # outside the port lock: the session's bookings wait for it
                 self.error = None
             except Exception as exc:  # noqa: BLE001 - a lost port too: reported once, retried, never a dead thread
                 text = str(exc) if isinstance(exc, RisError) else f"{type(exc).__name__}: {exc}"

@@ -226,7 +226,16 @@ class RisController(RisLink):
 
     def sync_clock(self, samples: int = 16) -> ClockFit:
         """Add `samples` TIME round trips to the clock history (its last CLOCK_WINDOW_S) and fit it."""
-        self.clock = ris_clock.sync_clock(self, self.clock_history, samples)
+        self.exchange_time(samples)
+        return self.refit_clock()
+
+    def exchange_time(self, samples: int) -> None:
+        """Add `samples` TIME round trips to the clock history, without fitting it."""
+        ris_clock.exchange(self, self.clock_history, samples)
+
+    def refit_clock(self) -> ClockFit:
+        """Fit the clock history (no use of the port)."""
+        self.clock = ris_clock.fit(self, self.clock_history)
         return self.clock
 
     def prepare(self, plan) -> PreparedPlan:

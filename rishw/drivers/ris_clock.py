@@ -10,7 +10,13 @@ from rishw.drivers.ris_link import RisLink, RisStateError, RisTimeoutError
 
 
 def sync_clock(link: RisLink, history: ClockHistory, samples: int = 16) -> ClockFit:
-    """Add `samples` TIME round trips over `link` to the clock history and fit it.
+    """Add `samples` TIME round trips over `link` to the clock history and fit it."""
+    exchange(link, history, samples)
+    return fit(link, history)
+
+
+def exchange(link: RisLink, history: ClockHistory, samples: int) -> None:
+    """Add `samples` TIME round trips over `link` to the clock history.
 
     A sample is (host clock just before the write, host clock at the read that delivered
     the reply, device reading): bounds of the reading's instant even if the write is
@@ -35,6 +41,10 @@ def sync_clock(link: RisLink, history: ClockHistory, samples: int = 16) -> Clock
     if samples and not accepted:
         raise RisStateError(f"RIS controller at {link.url}: its clock readings disagree with their history (the "
                             f"device may have restarted); synchronise again to confirm")
+
+
+def fit(link: RisLink, history: ClockHistory) -> ClockFit:
+    """The fit of the history: no use of the port, so the clock keeper does it outside its lock."""
     try:
         lead_ns = len(fp.encode(fp.Time(seq=0))) * 10e9 / link.baudrate
         return history.fit(time.monotonic_ns(), lead_ns)

@@ -142,8 +142,9 @@ def main() -> None:
                                          "schedule" if timing == "device" else "write_rows",
                                          [s["scheduled_ns"] for s in steps], [s["angle_deg"] for s in steps], late,
                                          {s["seq"] for s in steps}, lost)
-                print(f"    level readings lost {result.summary['lost_samples']} of {result.summary['samples']}; "
-                      f"ended {result.summary['ended']}")
+                print(f"    late steps {result.summary['late_steps']}, rebooked or resent "
+                      f"{sum(s.get('reschedules', 0) for s in steps)}; level readings lost "
+                      f"{result.summary['lost_samples']} of {result.summary['samples']}; ended {result.summary['ended']}")
             results["naive"] = naive_baseline(inst, backdoor, plan, spec)
     finally:
         for hog in hogs:
