@@ -24,6 +24,7 @@ from rishw.session.device_timing import LOOP_S, MIN_LEAD_S, RESCHEDULE_US, Timed
 log = structlog.get_logger("rishw.session")
 
 READY_TIMEOUT_S = 10.0
+LATE_WRITE_NS = 50_000  # a write this long after its deadline is a late step (the target: 99 % within it)
 
 
 class HostTimedSteps(TimedSteps):
@@ -34,6 +35,11 @@ class HostTimedSteps(TimedSteps):
         self.sent_ns: dict[int, int] = {}  # k -> the deadline last handed over
         self.written: dict[int, object] = {}  # seq -> step, written and not yet acknowledged
 
+    def start(self) -> None:
+        """The step process, started before the rotation: an interpreter starting on a busy host
+        takes hundreds of ms, and at 10 deg/s the pre-roll is half a second."""
+        self._proc, self._commands, self._replies = self._start()
+
     def execute(self, deadline_s: float) -> None:
         with self.run.inst.keeper.port_lock:
             prepared = self.ris.prepare(self.run.plan).steps  # every frame encoded before the first is due
@@ -42,18 +48,25 @@ class HostTimedSteps(TimedSteps):
             for step, frame in zip(self.steps, prepared):
                 step.seq = frame.seq
                 self.prepared[step.index] = frame
-            proc, commands, replies = self._start()
             try:
-                self._steps(commands, replies, deadline_s)
-                commands.write(json.dumps({"end": True}) + "\n")
-                commands.flush()
-                proc.wait(timeout=2.0)
+                self._steps(self._commands, self._replies, deadline_s)
+                self._commands.write(json.dumps({"end": True}) + "\n")
+                self._commands.flush()
+                self._proc.wait(timeout=2.0)
             finally:
-                if proc.poll() is None:
-                    proc.kill()
-                    proc.wait()
-                commands.close()
-                replies.close()
+                self.close()
+
+    def close(self) -> None:
+        """The step process ended, on every path (the run's end calls it too)."""
+        proc = getattr(self, "_proc", None)
+        if proc is None:
+            return
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        self._commands.close()
+        self._replies.close()
+        self._proc = None
 
     def _start(self):
         cmd_r, cmd_w = os.pipe()
@@ -121,7 +134,7 @@ class HostTimedSteps(TimedSteps):
                 step.write_ns, step.write_late_ns = msg["write_ns"], msg["late_ns"]
                 step.handover_lead_ns = msg["write_ns"] - msg["late_ns"] - msg["received_ns"]
                 step.cpu_lost_ns, step.stolen_ns = msg["cpu_lost_ns"], msg["stolen_ns"]
-                step.late = step.late or msg["late_ns"] > 0
+                step.late = step.late or msg["late_ns"] > LATE_WRITE_NS
                 self.written[step.seq] = step
         for seq, reply in self.ris.poll_replies(self.written).items():
             step = self.written.pop(seq)

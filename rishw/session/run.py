@@ -64,11 +64,12 @@ class Run:
         self._acq = None
         self._acq_error: Exception | None = None
         self._slow_since: float | None = None
+        self._host_steps: HostTimedSteps | None = None
 
     # ------------------------------------------------------------------ the whole run
     def execute(self) -> RunResult:
         self.plan = self._check()
-        fit = AngleFit(self.spec.speed_deg_s)
+        fit = self._fit = AngleFit(self.spec.speed_deg_s)
         listener = self._position_listener(fit)
         writer = self.writer = RunWriter(self.runs_root, self.spec.name)
         ended, moved, sink = "done", False, None
@@ -125,11 +126,16 @@ class Run:
         with inst.keeper.port_lock:
             inst.ris.write_table(self.plan.start_table)
         log.info("start table written and verified", crc=f"0x{inst.ris.crc_of(self.plan.start_table):04x}")
+        if spec.timing == "host":
+            delay = float(self.chamber.get("ris", {}).get("processing_delay_s", 0.0))
+            self._host_steps = HostTimedSteps(self, self._fit, delay)
         self.progress(phase="to the pre-roll angle")
         self.turntable.move_to(spec.from_deg - spec.preroll_deg, self.turntable.max_speed_deg_s)
         self.turntable.wait_until_stopped(MOVE_TIMEOUT_S)
         pm = inst.powermeter
         pm.configure(self.cfg.surface.geometry.freq_hz, "FAST", aperture_s=spec.aperture_s)
+        if spec.timing == "host":
+            self._host_steps.start()
 
     def _kickoff(self) -> None:
         self._acq = threading.Thread(target=self._acquire, name="run-acquire", daemon=True)
@@ -145,8 +151,7 @@ class Run:
         if spec.timing == "device":
             DeviceTimedSteps(self, fit).execute(time.monotonic() + span_s + 5.0)
         else:
-            delay = float(self.chamber.get("ris", {}).get("processing_delay_s", 0.0))
-            HostTimedSteps(self, fit, delay).execute(time.monotonic() + span_s + 5.0)
+            self._host_steps.execute(time.monotonic() + span_s + 5.0)
         end = spec.to_deg + spec.postroll_deg
         self.turntable.wait_for(lambda s: s.angle_deg >= end, spec.postroll_deg / spec.speed_deg_s + 5.0)
         self.turntable.stop()
@@ -226,6 +231,8 @@ class Run:
             stopped = self._emergency_stop() if ended == "emergency stop" else self.turntable.stop_safely()
             log.info("turntable stopped" if stopped else "turntable stop NOT confirmed: check it", why=ended)
         self.turntable.remove_listener(listener)
+        if self._host_steps is not None:
+            self._host_steps.close()
         try:
             with inst.keeper.port_lock:
                 inst.ris.cancel_schedule()
