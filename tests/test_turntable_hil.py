@@ -140,8 +140,8 @@ HOST = textwrap.dedent("""
     from rishw.drivers.turntable.cia402 import Cia402Turntable
     from rishw.emulators.backdoor import BackdoorClient
     logs.configure()
-    channel, node_id, counts, backdoor, lose_link = sys.argv[1:6]
-    tt = Cia402Turntable(channel, node_id=int(node_id), counts_per_deg=float(counts))
+    channel, node_id, counts, backdoor, lose_link, can_link = sys.argv[1:7]
+    tt = Cia402Turntable(channel, node_id=int(node_id), counts_per_deg=float(counts), can_link=can_link == "1")
     tt.open()
     if lose_link == "1":  # the drive's heartbeat missing for about 1 s, then back
         with BackdoorClient(backdoor) as bd:
@@ -170,7 +170,7 @@ def test_killed_host_stops_the_drive_within_its_consumer_time(chamber, lose_link
     endpoints, backdoor = chamber
     can = endpoints["turntable_can"]
     host = subprocess.Popen([sys.executable, "-c", HOST, can["channel_tcp"], str(can["node_id"]), str(can["counts_per_deg"]),
-                             endpoints["backdoor"], "1" if lose_link else "0"],
+                             endpoints["backdoor"], "1" if lose_link else "0", "0"],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         assert host.stdout.readline().strip() == "running"
@@ -192,14 +192,14 @@ def test_killed_host_stops_the_drive_within_its_consumer_time(chamber, lose_link
 
 
 def test_a_frozen_host_stops_the_drive_after_its_host_timeout(chamber):
-    """A host process stopped (SIGSTOP: frozen, as by a debugger or a swap storm) keeps its CAN
+    """With can_link, a host process stopped (SIGSTOP: frozen, as by a debugger or a swap storm) keeps its CAN
     link process sending the heartbeat for host_timeout_ms (1 s: a Python host starved that long
     is tolerated), then the link silences it and the drive's consumer stops the drive; the host,
     running again, is told why."""
     endpoints, backdoor = chamber
     can = endpoints["turntable_can"]
     host = subprocess.Popen([sys.executable, "-c", HOST, can["channel_tcp"], str(can["node_id"]), str(can["counts_per_deg"]),
-                             endpoints["backdoor"], "0"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+                             endpoints["backdoor"], "0", "1"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         assert host.stdout.readline().strip() == "running"
         os.kill(host.pid, signal.SIGSTOP)

@@ -128,7 +128,7 @@ def test_a_jog_that_stops_at_a_soft_limit_says_so(chamber, capsys, tmp_path):
 @pytest.mark.parametrize("kind", ["can", "serial"])
 def test_every_signal_stops_a_jog(chamber, kind, signum):
     """The signal goes to the whole process group, as a terminal's Ctrl-C or a service manager's
-    stop sends it: the CAN link process (rishw.realtime.can_link) outlives it so the stop goes out."""
+    stop sends it (with can_link the CAN link process ignores it, so the stop can go out through it)."""
     endpoints, backdoor = chamber
     link = can_cli(endpoints) if kind == "can" else ["turntable", "--serial", endpoints["turntable_serial"]]
     proc = rishw_process(*link, "jog", "--velocity", "5", start_new_session=True)
@@ -172,12 +172,12 @@ def test_unplugged_can_adapter_mid_move_is_one_clear_error_and_the_drive_stops(c
 
 
 def test_a_host_starved_of_its_interpreter_does_not_stop_the_drive(chamber):
-    """SYNC and the heartbeat come from the CAN link process: this process keeping the GIL from
+    """With can_link, SYNC and the heartbeat come from the CAN link process: this process keeping the GIL from
     its own threads for 0.55 s (beyond the drive's 400 ms consumer time, which stopped the drive
     when they were threads of the session's process) changes nothing on the drive, and the
     samples of that time keep the instants of their SYNCs."""
     endpoints, backdoor = chamber
-    with can_turntable(endpoints) as tt:
+    with can_turntable(endpoints, can_link=True) as tt:
         tt.run(10)
         tt.wait_for(lambda s: s.angle_deg > 1.0, timeout=5)
         samples = []
@@ -202,7 +202,7 @@ def test_a_host_starved_of_its_interpreter_does_not_stop_the_drive(chamber):
 
 def test_a_dead_can_link_process_is_a_lost_link_and_the_drive_stops(chamber):
     endpoints, backdoor = chamber
-    with can_turntable(endpoints) as tt:
+    with can_turntable(endpoints, can_link=True) as tt:
         tt.run(10)
         tt.wait_for(lambda s: s.angle_deg > 1.0, timeout=5)
         os.kill(tt._link._proc.pid, signal.SIGKILL)

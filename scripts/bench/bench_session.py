@@ -46,6 +46,13 @@ def toggling_plan(surface, steps: int, period_s: float, speed: float, start_deg:
     return plans.Plan.from_tables("toggle", a, (np.arange(steps) + 0.5) * period_s, tables, 1, move)
 
 
+def chamber_sections(ep: dict) -> dict:
+    """The emulated chamber's config, the turntable with its CAN link process (docs/turntable.md)."""
+    sections = sections_from_endpoints(ep)
+    sections["turntable"]["can_link"] = True
+    return sections
+
+
 def stats(values) -> str:
     v = np.abs(np.asarray(values, dtype=float))
     return f"p50 {np.percentile(v, 50):9.1f}  p99 {np.percentile(v, 99):9.1f}  max {v.max():9.1f}"
@@ -127,9 +134,9 @@ def main() -> None:
     results = {}
     try:
         with emulator("--baud", str(args.baud)) as (ep, _), BackdoorClient(ep["backdoor"]) as backdoor, \
-                connect(sections_from_endpoints(ep)) as inst, tempfile.TemporaryDirectory() as runs:
+                connect(chamber_sections(ep)) as inst, tempfile.TemporaryDirectory() as runs:
             plan = toggling_plan(cfg.surface, args.steps, args.period, speed, start)
-            sections = sections_from_endpoints(ep)
+            sections = chamber_sections(ep)
             for timing in ("device", "host"):
                 spec = SessionSpec(name=f"bench-{timing}", plan="row-by-row", from_deg=start,
                                    to_deg=plan.move.to_deg, speed_deg_s=speed, timing=timing)

@@ -9,12 +9,13 @@ limits and the option codes the driver relies on; TPDO1 (position actual) and TP
 controlword sequence, each step confirmed by SDO. Controlword and set-points go by SDO, all of
 them through one lock: canopen's SDO client is not thread-safe, and the watchdog issues SDOs too.
 
-The adapter, SYNC, the host heartbeat and the supervision of the drive's heartbeat and stream
-live in the CAN link process (rishw.realtime.can_link), so that nothing this process does
-(a GIL held, a busy host) delays them; canopen runs here on its LinkBus. The link tells the
-instant of every SYNC: a drive samples at SYNC, so each synchronous TPDO is stamped with the
-SYNC it answers. This process sends the link a keepalive; frozen for host_timeout_ms, it is
-taken for dead and the drive's consumer stops the drive.
+SYNC and the host heartbeat come from one thread of ours, which records the instant of every
+SYNC: a drive samples at SYNC, so each synchronous TPDO is stamped with the SYNC it answers.
+With can_link=True the adapter, SYNC, the heartbeat and the watch of the drive live in the CAN
+link process instead (rishw.realtime.can_link), so that nothing this process does (a GIL held,
+a busy host) delays them; canopen runs here on its LinkBus, and this process sends the link a
+keepalive (frozen for host_timeout_ms, it is taken for dead). Not yet the default: see
+docs/turntable.md.
 """
 
 from __future__ import annotations
@@ -64,8 +65,9 @@ class Cia402Turntable(Turntable):
     def __init__(self, channel: str, interface: str = "slcan", bitrate: int = 500_000, node_id: int = 1,
                  counts_per_deg: float = 10_000.0, gear_ratio: float = 1.0, sync_period_s: float = 0.01,
                  heartbeat_ms: int = 100, consumer_ms: int = 400, drive_heartbeat_ms: int = 100,
-                 drive_timeout_ms: int = 800, host_timeout_ms: int = 1000, sample_time_index: int | None = None, bus_kwargs: dict | None = None,
-                 sdo_timeout_s: float = 0.5, enable: bool = True, reset_fault: bool = False, **limits) -> None:
+                 drive_timeout_ms: int = 800, host_timeout_ms: int = 1000, can_link: bool = False,
+                 sample_time_index: int | None = None, bus_kwargs: dict | None = None, sdo_timeout_s: float = 0.5,
+                 enable: bool = True, reset_fault: bool = False, **limits) -> None:
         super().__init__(**limits)
         _check_int("node_id", node_id, 1, 127)
         _check_int("bitrate", bitrate, 10_000, 1_000_000)
@@ -87,6 +89,8 @@ class Cia402Turntable(Turntable):
                                  f"drive_heartbeat_ms={drive_heartbeat_ms}")
         if host_timeout_ms < 2 * heartbeat_ms:
             raise TurntableError(f"host_timeout_ms={host_timeout_ms} must be at least twice heartbeat_ms={heartbeat_ms}")
+        if not isinstance(can_link, bool):
+            raise TurntableError(f"can_link={can_link!r}: must be true or false")
         if not isinstance(channel, str) or not channel:
             raise TurntableError(f"channel={channel!r}: give the CAN adapter's channel as a string "
                                  f"(a port such as /dev/ttyACM0, socket://HOST:PORT, or can0)")
@@ -96,7 +100,8 @@ class Cia402Turntable(Turntable):
         self.sync_period_s = float(sync_period_s)
         self.heartbeat_ms, self.consumer_ms = heartbeat_ms, consumer_ms
         self.drive_heartbeat_ms, self.drive_timeout_ms = drive_heartbeat_ms, drive_timeout_ms
-        self.host_timeout_ms = host_timeout_ms
+        self.host_timeout_ms, self.can_link = host_timeout_ms, can_link
+        self._link: LinkBus | None = None
         self.sample_time_index = sample_time_index
         self.bus_kwargs = dict(bus_kwargs or {})
         if interface == "slcan":
@@ -108,7 +113,7 @@ class Cia402Turntable(Turntable):
         self.network: canopen.Network | None = None
         self.node: canopen.RemoteNode | None = None
         self._sdo_lock = threading.RLock()
-        self._link: LinkBus | None = None
+        self._drive_heartbeat_ns: int | None = None
         self._drive_nmt: int | None = None
         self._statusword = 0
         self._velocity = 0.0
@@ -120,25 +125,33 @@ class Cia402Turntable(Turntable):
         self._threads: list[threading.Thread] = []
         self._running = False
         self._heartbeat_on = False
+        self._sync_on = False
+        self._stream_ns = 0  # the newest position's arrival, or the start of SYNC
         self.lost: str | None = None
         self.lost_ns = 0
         self.dropped_samples = 0  # TPDOs that answer no SYNC we know of
         self.heartbeat_max_late_ns = 0  # the latest our heartbeat went out after its deadline
-        self.cyclic_priority = ""  # the scheduling the link process's SYNC/heartbeat thread got
+        self.cyclic_priority = ""  # the scheduling the SYNC/heartbeat thread got
+        self._rx_priority = ""
 
     # ------------------------------------------------------------------ set-up
     def open(self) -> None:
+        self.network = canopen.Network()
         try:
-            self._link = LinkBus(self.channel, on_event=self._on_link_event, interface=self.interface,
-                                 bitrate=self.bitrate, bus_kwargs=self.bus_kwargs, node_id=self.node_id,
-                                 host_node_id=HOST_NODE_ID, sync_period_ns=round(self.sync_period_s * 1e9),
-                                 heartbeat_ms=self.heartbeat_ms, drive_timeout_ms=self.drive_timeout_ms,
-                                 stale_after_s=self.stale_after_s, host_timeout_ms=self.host_timeout_ms)
-        except (can.CanError, OSError, ValueError, TypeError) as exc:
+            if self.can_link:
+                self.network.bus = self._link = LinkBus(
+                    self.channel, on_event=self._on_link_event, interface=self.interface, bitrate=self.bitrate,
+                    bus_kwargs=self.bus_kwargs, node_id=self.node_id, host_node_id=HOST_NODE_ID,
+                    sync_period_ns=round(self.sync_period_s * 1e9), heartbeat_ms=self.heartbeat_ms,
+                    drive_timeout_ms=self.drive_timeout_ms, stale_after_s=self.stale_after_s,
+                    host_timeout_ms=self.host_timeout_ms)
+                self.cyclic_priority = self._link.priority
+            self.network.connect(interface=self.interface, channel=self.channel, bitrate=self.bitrate,
+                                 **self.bus_kwargs)
+        except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
+            self.network = None
             raise TurntableError(f"{self.name}: cannot open the CAN adapter ({exc}); check the adapter, "
                                  f"its port and the interface name") from None
-        self.cyclic_priority = self._link.priority
-        self.network = canopen.Network(self._link).connect()
         self.network.notifier.add_listener(_RxErrors(self._link_lost))
         self.node = canopen.RemoteNode(self.node_id, p.object_dictionary(self.node_id, self.sample_time_index))
         self.network.add_node(self.node)
@@ -171,9 +184,12 @@ class Cia402Turntable(Turntable):
         node.tpdo[1].add_callback(self._on_position)
         node.tpdo[2].add_callback(self._on_status)
         self._running = True
-        thread = threading.Thread(target=self._keepalive, name="cia402-keepalive", daemon=True)
-        thread.start()
-        self._threads.append(thread)
+        threads = ((self._keepalive, "cia402-keepalive"),) if self._link else \
+            ((self._cyclic, "cia402-sync-heartbeat"), (self._watch, "cia402-watch"))
+        for target, name in threads:
+            thread = threading.Thread(target=target, name=name, daemon=True)
+            thread.start()
+            self._threads.append(thread)
         self._configure()
         if p.state_of(self._statusword) in ("FAULT", "FAULT REACTION ACTIVE"):
             self.reset_fault()  # asked for explicitly (reset_fault=True); logged with its code
@@ -185,12 +201,14 @@ class Cia402Turntable(Turntable):
         """NMT, heartbeats with supervision confirmed, limits, option codes, PDOs, SYNC."""
         node = self.node
         with self._sdo_lock:
-            self._link.tell("sync", False, -1)
+            self._sync_on = False
+            self._tell("sync", False, -1)
             node.nmt.state = "PRE-OPERATIONAL"
             node.nmt.wait_for_heartbeat(timeout=max(2.0, 3 * self.drive_heartbeat_ms / 1000))
             self._set(p.PRODUCER_HEARTBEAT, self.drive_heartbeat_ms)
-            self._link.tell("beat", True)  # and the drive's heartbeat watched from now
+            self._drive_heartbeat_ns = time.monotonic_ns()
             self._heartbeat_on = True
+            self._tell("beat", True)  # the link watches the drive's heartbeat from now
             self._supervise()
             self._set(p.SOFTWARE_LIMITS, round(self.min_deg * self.counts_per_deg), 1)
             self._set(p.SOFTWARE_LIMITS, round(self.max_deg * self.counts_per_deg), 2)
@@ -218,7 +236,9 @@ class Cia402Turntable(Turntable):
                 rpdo.enabled = False
             node.pdo.save()
             node.nmt.state = "OPERATIONAL"
-            self._link.tell("sync", True, node.tpdo[1].cob_id)
+            self._stream_ns = time.monotonic_ns()
+            self._sync_on = True
+            self._tell("sync", True, node.tpdo[1].cob_id)
         if node.tpdo[2].wait_for_reception(1.0) is None:
             raise TurntableError(f"{self.name}: no TPDO after NMT start and SYNC; check the drive's PDO support")
 
@@ -323,7 +343,65 @@ class Cia402Turntable(Turntable):
             why = f"; the link was lost: {self.lost}" if self.lost else "; check the CAN link"
             raise TurntableError(f"{self.name}: no answer from the drive ({exc}){why}") from None
 
-    # ------------------------------------------------------------------ the link process, supervision
+    # ------------------------------------------------------------------ SYNC, heartbeat, supervision
+    def _cyclic(self) -> None:
+        """SYNC every sync period and our heartbeat every heartbeat_ms, on absolute deadlines, at a
+        raised priority where permitted (rishw.priority: a late heartbeat stops the drive)."""
+        network = self.network
+        self.cyclic_priority = raise_thread_priority(fifo=20, why="CiA 402 SYNC and host heartbeat")
+        sync_ns, beat_ns = int(self.sync_period_s * 1e9), self.heartbeat_ms * 1_000_000
+        # straight to the bus, not through canopen's send lock: an SDO caller of normal priority
+        # preempted while holding it kept this thread waiting up to 381 ms on a busy host. A
+        # python-can bus writes a frame in one system call, so frames of two threads never mix.
+        bus = network.bus
+        heartbeat = can.Message(arbitration_id=0x700 + HOST_NODE_ID, data=bytes([NMT_OPERATIONAL]),
+                                is_extended_id=False)
+        sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
+        next_sync = next_beat = time.monotonic_ns()
+        while self._running:
+            now = time.monotonic_ns()
+            try:
+                if now >= next_beat:
+                    self.heartbeat_max_late_ns = max(self.heartbeat_max_late_ns, now - next_beat)
+                    if self._heartbeat_on:
+                        bus.send(heartbeat)
+                    next_beat = max(next_beat + beat_ns, now)  # late: no burst of beats
+                if now >= next_sync:
+                    if self._sync_on:
+                        self._sync_index += 1
+                        self._syncs.append((self._sync_index, time.monotonic_ns()))
+                        bus.send(sync)
+                    next_sync = max(next_sync + sync_ns, now)
+            except Exception as exc:  # noqa: BLE001 - the adapter is gone: say so once, keep the schedule
+                self._link_lost(f"CAN send failed ({type(exc).__name__}: {exc})")
+                time.sleep(0.1)
+            time.sleep(max(0.0, (min(next_sync, next_beat) - time.monotonic_ns()) / 1e9))
+
+    def _watch(self) -> None:
+        """The drive's heartbeat: missing for drive_timeout_ms means the drive or the bus is gone;
+        when it comes back, our heartbeat resumes at once (supervision never stays off)."""
+        raise_thread_priority(why="CiA 402 watch")
+        while self._running:
+            time.sleep(0.02)
+            seen = self._drive_heartbeat_ns
+            if seen is None:
+                continue
+            age_ms = (time.monotonic_ns() - seen) / 1e6
+            stream_age_s = (time.monotonic_ns() - self._stream_ns) / 1e9
+            if age_ms > self.drive_timeout_ms:
+                self._link_lost(f"no heartbeat from the drive for {age_ms:.0f} ms")
+            elif self._sync_on and stream_age_s > self.stale_after_s:
+                self._link_lost(f"no position from the drive for {stream_age_s * 1000:.0f} ms")
+            elif self.lost and not self._heartbeat_on and seen > self.lost_ns:
+                self._heartbeat_on = True
+                self.log.warning("turntable drive heard again; host heartbeat on. Commands stay refused "
+                                 "until reset_fault()", drive=self.name, was=self.lost)
+
+    # ------------------------------------------------------------------ with the CAN link process
+    def _tell(self, *msg) -> None:
+        if self._link is not None:
+            self._link.tell(*msg)
+
     def _keepalive(self) -> None:
         """Tells the link this process runs; raised priority where permitted (rishw.priority)."""
         raise_thread_priority(fifo=20, why="CiA 402 host keepalive")
@@ -357,7 +435,7 @@ class Cia402Turntable(Turntable):
         self.lost, self.lost_ns = why, time.monotonic_ns()
         self._heartbeat_on = False
         try:
-            self._link.tell("lost")  # silenced there, if the link did not find the loss itself
+            self._tell("lost")  # the link silences our heartbeat, if it did not find the loss itself
         except can.CanError:
             pass
         self.log.error("turntable drive lost: quick stop sent, host heartbeat off", drive=self.name, why=why)
@@ -378,6 +456,7 @@ class Cia402Turntable(Turntable):
 
     # ------------------------------------------------------------------ the stream
     def _on_heartbeat(self, state: int) -> None:
+        self._drive_heartbeat_ns = time.monotonic_ns()
         self._drive_nmt = state
 
     def _sync_of(self, received: int, angle: float) -> tuple[int, int] | None:
@@ -400,7 +479,8 @@ class Cia402Turntable(Turntable):
 
     def _on_position(self, pdo_map) -> None:
         try:
-            received = round(pdo_map.timestamp * 1e9)  # its arrival at the link process
+            # its arrival: stamped by the link process, or now (canopen's receive thread)
+            received = round(pdo_map.timestamp * 1e9) if self._link else time.monotonic_ns()
             counts = pdo_map[p.POSITION_ACTUAL].raw
             if self.sample_time_index:
                 t = self._drive_time(pdo_map[self.sample_time_index].raw * 1000, received)
@@ -410,6 +490,7 @@ class Cia402Turntable(Turntable):
                     self.dropped_samples += 1  # no SYNC it could answer: not trusted
                     return
                 self._last_sample_sync, t = sync
+            self._stream_ns = received
             self._publish(PositionSample(int(t), counts / self.counts_per_deg, self._velocity, received))
         except Exception as exc:  # noqa: BLE001 - an exception here would stop canopen's receive thread
             self.log.error("turntable position not decoded", drive=self.name, error=str(exc))
@@ -427,6 +508,8 @@ class Cia402Turntable(Turntable):
                        meaning=p.ERROR_TEXT.get(emcy.code, "drive fault"))
 
     def _on_status(self, pdo_map) -> None:
+        if not self._rx_priority:  # python-can's receive thread: the drive's heartbeat and the stream
+            self._rx_priority = raise_thread_priority(why="CAN receive")
         self._statusword = pdo_map[p.STATUSWORD].raw
         self._velocity = pdo_map[p.VELOCITY_ACTUAL].raw / self.counts_per_deg
         self._still = self._still + 1 if abs(self._velocity) < self.standstill_deg_s else 0
@@ -583,7 +666,8 @@ class Cia402Turntable(Turntable):
             if not self._heartbeat_on:
                 raise TurntableError(f"{self.name}: the drive is still not heard ({self.lost}); check the link")
             self.log.warning("turntable link loss cleared by reset_fault", drive=self.name, was=self.lost)
-            self._link.tell("rearm")  # the stream is judged afresh from here
+            self._stream_ns = time.monotonic_ns()  # the stream is judged afresh from here
+            self._tell("rearm")
             self.lost = None
             if self._drive_nmt != NMT_OPERATIONAL:
                 self.log.warning("turntable drive restarted meanwhile; setting it up again", drive=self.name)

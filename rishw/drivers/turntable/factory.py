@@ -15,7 +15,7 @@ INT_KEYS = ("bitrate", "node_id", "baud", "heartbeat_ms", "consumer_ms", "drive_
 STRING_KEYS = ("kind", "channel", "interface", "port")
 COMMON_KEYS = ("min_deg", "max_deg", "max_speed_deg_s", "standstill_deg_s")
 CAN_KEYS = ("sync_period_s", "heartbeat_ms", "consumer_ms", "drive_heartbeat_ms", "drive_timeout_ms",
-            "host_timeout_ms", "sample_time_index", "gear_ratio")
+            "host_timeout_ms", "can_link", "sample_time_index", "gear_ratio")
 
 
 def checked(section: dict, sources: dict) -> dict:
@@ -29,6 +29,8 @@ def checked(section: dict, sources: dict) -> dict:
             raise ConfigError(f"{where}: {value!r} must be a whole number")
         if key in STRING_KEYS and not isinstance(value, str):
             raise ConfigError(f"{where}: {value!r} must be a string (in quotes)")
+        if key == "can_link" and not isinstance(value, bool):
+            raise ConfigError(f"{where}: {value!r} must be true or false")
         if key == "speed_presets" and not (isinstance(value, list) and value):
             raise ConfigError(f"{where}: {value!r} must be a list of speeds in deg/s, for S1 .. S8")
     if section.get("kind", "can") not in ("can", "serial"):
