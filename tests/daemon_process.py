@@ -51,6 +51,7 @@ def turning(client: Client, backdoor, timeout: float = 60.0) -> None:
     while time.monotonic() < deadline:
         if backdoor.call("turntable")["velocity_deg_s"] > 4.0:
             return
-        assert client.queue()["running"] is not None or client.history(), "the session never started"
+        queue = client.queue()  # started, or still waiting to be taken (a busy host is slow to take it)
+        assert queue["running"] is not None or queue["items"] or client.history(), "the session never started"
         time.sleep(0.02)
     raise AssertionError("the session never started turning")

@@ -73,7 +73,7 @@ class SessionSpec:
             number("switch_deg", self.from_deg, self.to_deg)
             if self.plan != "direct":
                 raise ConfigError("session switch_deg: only the direct plan has one switch; "
-                                  f"remove it or use plan = \"direct\"")
+                                  "remove it or use plan = \"direct\"")
 
     @property
     def duration_s(self) -> float:
