@@ -34,6 +34,7 @@ class HostTimedSteps(TimedSteps):
         self.prepared = {}
         self.sent_ns: dict[int, int] = {}  # k -> the deadline last handed over
         self.written: dict[int, object] = {}  # seq -> step, written and not yet acknowledged
+        self._proc: subprocess.Popen | None = None
 
     def start(self) -> None:
         """The step process, started before the rotation: an interpreter starting on a busy host
@@ -58,7 +59,7 @@ class HostTimedSteps(TimedSteps):
 
     def close(self) -> None:
         """The step process ended, on every path (the run's end calls it too)."""
-        proc = getattr(self, "_proc", None)
+        proc = self._proc
         if proc is None:
             return
         if proc.poll() is None:

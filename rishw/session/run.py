@@ -126,16 +126,15 @@ class Run:
         with inst.keeper.port_lock:
             inst.ris.write_table(self.plan.start_table)
         log.info("start table written and verified", crc=f"0x{inst.ris.crc_of(self.plan.start_table):04x}")
-        if spec.timing == "host":
+        if spec.timing == "host":  # its step process starts while the table moves to the pre-roll angle
             delay = float(self.chamber.get("ris", {}).get("processing_delay_s", 0.0))
             self._host_steps = HostTimedSteps(self, self._fit, delay)
+            self._host_steps.start()
         self.progress(phase="to the pre-roll angle")
         self.turntable.move_to(spec.from_deg - spec.preroll_deg, self.turntable.max_speed_deg_s)
         self.turntable.wait_until_stopped(MOVE_TIMEOUT_S)
         pm = inst.powermeter
         pm.configure(self.cfg.surface.geometry.freq_hz, "FAST", aperture_s=spec.aperture_s)
-        if spec.timing == "host":
-            self._host_steps.start()
 
     def _kickoff(self) -> None:
         self._acq = threading.Thread(target=self._acquire, name="run-acquire", daemon=True)

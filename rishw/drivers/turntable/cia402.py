@@ -393,9 +393,12 @@ class Cia402Turntable(Turntable):
             elif self._sync_on and stream_age_s > self.stale_after_s:
                 self._link_lost(f"no position from the drive for {stream_age_s * 1000:.0f} ms")
             elif self.lost and not self._heartbeat_on and seen > self.lost_ns:
-                self._heartbeat_on = True
-                self.log.warning("turntable drive heard again; host heartbeat on. Commands stay refused "
-                                 "until reset_fault()", drive=self.name, was=self.lost)
+                self._heard_again()
+
+    def _heard_again(self) -> None:
+        self._heartbeat_on = True
+        self.log.warning("turntable drive heard again; host heartbeat on. Commands stay refused "
+                         "until reset_fault()", drive=self.name, was=self.lost)
 
     # ------------------------------------------------------------------ with the CAN link process
     def _tell(self, *msg) -> None:
@@ -421,9 +424,7 @@ class Cia402Turntable(Turntable):
         elif kind == "lost":
             self._link_lost(args[0])
         elif kind == "heard":
-            self._heartbeat_on = True
-            self.log.warning("turntable drive heard again; host heartbeat on. Commands stay refused "
-                             "until reset_fault()", drive=self.name, was=self.lost)
+            self._heard_again()
         elif kind == "stats":
             self.heartbeat_max_late_ns, self.cyclic_priority = args
 
