@@ -4,6 +4,8 @@ the true latch instants and the true turntable angle at them."""
 from __future__ import annotations
 
 import json
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -14,6 +16,7 @@ from rishw.emulators.backdoor import BackdoorClient
 from rishw.session import SessionSpec, connect, run, sections_from_endpoints
 from rishw.session.analysis import samples_from_readings
 from rishw.store import read_run
+from toggling_plan import toggling_plan
 
 ANGLE_MEDIAN_DEG = 0.02  # 2 ms at the run's 10 deg/s (see the row-by-row test)
 ANGLE_MAX_DEG = 0.08  # 8 ms: the emulated drive's worst sampling lag seen (the row-by-row test)
@@ -112,3 +115,46 @@ def test_host_timing_writes_each_step_on_its_deadline(chamber, tmp_path):
     true_angle = np.array(backdoor.call("angles", times_ns=[e["host_ns"] for e in latches])["angles_deg"])
     assert np.median(np.abs(true_angle - [st["angle_deg"] for st in steps])) <= ANGLE_MEDIAN_DEG
     assert s["collapse_events"] == 0
+
+
+def test_device_timing_rejoins_the_plan_after_a_stall(chamber, tmp_path):
+    """The session cannot reach the RIS port for longer than its queue of bookings covers (here
+    the port held 1.2 s; a GIL-starved host does the same): the steps due meanwhile are late, and
+    booked together once the port is free, so the run rejoins the plan instead of trailing it by
+    the stall to the end."""
+    inst, backdoor = chamber
+    period, steps, stall_s = 0.02, 200, 1.2  # the queue (31 bookings) covers 0.62 s
+    plan = toggling_plan(config.load(None).surface, steps, period, 5.0, -10.0)
+    before = backdoor.call("latches")["count"]
+    stalled = []
+
+    def stall():
+        deadline = time.monotonic() + 60
+        while backdoor.call("latches")["count"] < before + 40 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        with inst.keeper.port_lock:
+            stalled.append(time.monotonic_ns())
+            time.sleep(stall_s)
+        stalled.append(time.monotonic_ns())
+
+    holder = threading.Thread(target=stall, daemon=True)
+    holder.start()
+    result = run(SessionSpec(name="t", plan="row-by-row", from_deg=-10.0, to_deg=plan.move.to_deg, speed_deg_s=5.0,
+                             clock_history_s=HISTORY_S), config.load(None), inst, tmp_path, plan=plan)
+    holder.join(timeout=5)
+    s = result.summary
+    assert s["ended"] == "done" and s["steps_latched"] == steps and len(stalled) == 2
+    true_ns = {e["seq"]: e["host_ns"] for e in backdoor.call("latches", since=before)["latches"]
+               if e["source"] == "schedule"}
+    detail = s["steps_detail"]
+    late_ms = np.array([(true_ns[st["seq"]] - st["planned_ns"]) / 1e6 for st in detail])
+    planned = np.array([st["planned_ns"] for st in detail])
+    after = late_ms[planned > stalled[1] + 0.5e9]  # half a second after the port was free
+    assert len(after) > 50
+    # the old way: every later step booked ahead of the soonest instant, late by the stall to the end
+    assert np.median(np.abs(after)) < 1.0 and np.mean(np.abs(after) > 5.0) < 0.1, np.round(after, 1)
+    overdue = [st for st in detail if st["late"]]
+    assert overdue and all(stalled[0] < st["planned_ns"] < stalled[1] + 0.5e9 for st in overdue)
+    assert s["late_steps"] == len(overdue) < 60, "the steps due while the port was held, and a few after"
+    assert any(st["booked_with"] is not None for st in overdue), "booked together"
+    assert not backdoor.call("turntable")["moving"]

@@ -7,7 +7,8 @@ crossing of theta_k; sync = "time": t0 + t_k, t0 the crossing of the start angle
 when it comes within HORIZON_S. A booked step whose prediction then moves by more than
 RESCHEDULE_US is booked again (CANCEL_SCHEDULE clears the queue, so every pending step is
 booked again) unless one is due too soon to touch. A step predicted in the past is still
-booked, as soon as possible, and counted late. LATCHED reports say when each latch ran.
+booked, as soon as possible, and counted late; when several are (the bookings fell behind),
+they go in one booking, so the run rejoins the plan. LATCHED reports say when each latch ran.
 """
 
 from __future__ import annotations
@@ -69,7 +70,8 @@ class TimedSteps:
 class DeviceTimedSteps(TimedSteps):
     def __init__(self, run, fit: AngleFit) -> None:
         super().__init__(run, fit)
-        self.by_seq: dict[int, object] = {}
+        self.by_seq: dict[int, list] = {}  # a booking's seq -> its steps
+        self.last_booked_ns = 0
 
     def execute(self, deadline_s: float) -> None:
         """Until every step has latched; an error if one has not by deadline_s (monotonic)."""
@@ -84,12 +86,21 @@ class DeviceTimedSteps(TimedSteps):
             self._collect()
             time.sleep(LOOP_S)
 
+    def _pending(self) -> list:
+        """The steps booked and not latched: bookings go in order, so they follow the first step
+        not latched."""
+        out = []
+        for step in self.steps[self.first:]:
+            if step.seq is None:
+                break
+            if step.latched_us is None:
+                out.append(step)
+        return out
+
     def _book(self, window: list, now: int, queue_room: int) -> None:
-        fit = self.ris.clock
-        # bookings go in order, so the booked steps follow the first one not latched
-        pending = [s for s in self.steps[self.first:self.first + queue_room + 1] if s.seq is not None
-                   and s.latched_us is None]
-        moved = [s for s in pending if abs(s.planned_ns - s.scheduled_ns) > RESCHEDULE_US * 1e3]
+        pending = self._pending()
+        # a late step's booked instant is not its prediction by design: not a move
+        moved = [s for s in pending if not s.late and abs(s.planned_ns - s.scheduled_ns) > RESCHEDULE_US * 1e3]
         soonest = min((s.scheduled_ns for s in pending), default=None)
         if moved and soonest is not None and soonest - now > 2 * MIN_LEAD_S * 1e9:
             with self.lock:
@@ -100,29 +111,57 @@ class DeviceTimedSteps(TimedSteps):
                     s.seq, s.reschedules = None, s.reschedules + 1
             log.info("steps rebooked: the predicted instants moved", steps=[s.index for s in pending],
                      by_us=round(max(abs(s.planned_ns - s.scheduled_ns) for s in moved) / 1e3, 1))
-        booked = sum(1 for s in pending if s.seq is not None)
-        for step in window:
-            if step.seq is not None or step.latched_us is not None:
-                continue
-            if booked >= queue_room:
-                break  # in order: a later step never goes before an earlier one
-            at_ns = max(step.planned_ns, time.monotonic_ns() + int(MIN_LEAD_S * 1e9))
-            with self.lock:
-                try:
-                    seq = self.ris.schedule(int(round(fit.device_us(at_ns))), step.rows).seq
-                except RisNakError as exc:
-                    if exc.code != fp.NakCode.TIME_PAST:
-                        raise
-                    # the request reached the device after its instant (a retransmission, a stall):
-                    # booked again, further ahead, and counted late; never dropped
-                    at_ns = time.monotonic_ns() + int(3 * MIN_LEAD_S * 1e9)
-                    seq = self.ris.schedule(int(round(fit.device_us(at_ns))), step.rows).seq
-                    log.warning("step booked too late for the device; booked again", step=step.index)
-            t_us = int(round(fit.device_us(at_ns)))
+            pending, self.last_booked_ns = [], 0
+        slots = len({s.seq for s in pending})  # a booking of several steps takes one place
+        todo = [s for s in window if s.seq is None and s.latched_us is None]
+        while todo and slots < queue_room:  # in order: a later step never goes before an earlier one
+            batch = self._overdue(todo)
+            todo = todo[len(batch):]
+            self._book_batch(batch)
+            slots += 1
+
+    def _overdue(self, todo: list) -> list:
+        """The next booking: one step, or, when the bookings fell behind (a stall), every step that
+        can no longer be booked for its instant, together, so the run rejoins the plan at once
+        instead of trailing it by the stall to the end (one SCHEDULE, one latch: the surface then
+        shows what their latches one after another would have left)."""
+        soonest = time.monotonic_ns() + int(MIN_LEAD_S * 1e9)
+        batch, rows = [todo[0]], dict(todo[0].rows)
+        for step in todo[1:]:
+            if step.planned_ns >= soonest or len(self.ris.chunks(sorted({**rows, **step.rows}))) > 1:
+                break
+            batch.append(step)
+            rows.update(step.rows)
+        if len(batch) > 1:
+            log.warning("steps overdue: booked together, at the soonest instant",
+                        steps=[batch[0].index, batch[-1].index],
+                        late_ms=round((soonest - batch[0].planned_ns) / 1e6, 1))
+        return batch
+
+    def _book_batch(self, batch: list) -> None:
+        fit = self.ris.clock
+        rows = {}
+        for step in batch:
+            rows.update(step.rows)
+        with self.lock:  # the instant is taken with the port held: waiting for it makes no step late
+            at_ns = max(batch[0].planned_ns, time.monotonic_ns() + int(MIN_LEAD_S * 1e9), self.last_booked_ns)
+            try:
+                seq = self.ris.schedule(int(round(fit.device_us(at_ns))), rows).seq
+            except RisNakError as exc:
+                if exc.code != fp.NakCode.TIME_PAST:
+                    raise
+                # the request reached the device after its instant (a retransmission, a stall):
+                # booked again, further ahead, and counted late; never dropped
+                at_ns = time.monotonic_ns() + int(3 * MIN_LEAD_S * 1e9)
+                seq = self.ris.schedule(int(round(fit.device_us(at_ns))), rows).seq
+                log.warning("step booked too late for the device; booked again", step=batch[0].index)
+        self.last_booked_ns = at_ns  # the next booking is not for an earlier instant
+        t_us = int(round(fit.device_us(at_ns)))
+        for step in batch:
             step.late = step.late or at_ns > step.planned_ns
             step.seq, step.scheduled_ns, step.scheduled_us = seq, at_ns, t_us
-            self.by_seq[seq] = step
-            booked += 1
+            step.booked_with = batch[-1].index if len(batch) > 1 else None
+        self.by_seq[seq] = batch
 
     def _collect(self) -> None:
         with self.lock:
@@ -130,10 +169,10 @@ class DeviceTimedSteps(TimedSteps):
 
     def _collect_locked(self) -> None:
         for event in self.ris.poll_events(0.0):
-            step = self.by_seq.get(event.seq)
-            if step is None or step.latched_us is not None:
-                continue
-            step.latched_us = event.t_us
-            step.latched_ns = self.ris.clock.host_ns(event.t_us)
-            step.crc_ok = event.crc == step.crc
-            self.run.on_latched(step)
+            batch = self.by_seq.get(event.seq, [])
+            for step in batch:
+                if step.latched_us is None and step.seq == event.seq:
+                    step.latched_us = event.t_us
+                    step.latched_ns = self.ris.clock.host_ns(event.t_us)
+                    step.crc_ok = event.crc == batch[-1].crc  # the table after the booking's last step
+                    self.run.on_latched(step)

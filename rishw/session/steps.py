@@ -29,6 +29,7 @@ class StepRecord:
     latched_ns: int | None = None  # that, in host time through the clock fit
     angle_at_switch_deg: float | None = None  # from the position stream, at latched_ns
     late: bool = False  # scheduled or written after its planned instant
+    booked_with: int | None = None  # device timing: overdue, booked together with the steps up to this one
     reschedules: int = 0
     crc_ok: bool | None = None
 

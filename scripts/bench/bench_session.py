@@ -8,6 +8,7 @@ emulator's true turntable angle at the true latch against theta_k), p50 / p99 / 
 values, the drift of the last step, and the level readings lost.
 
     python scripts/bench/bench_session.py [--steps 2000] [--period 0.005] [--load] [--baud 921600]
+        [--timing device|host]
 """
 
 from __future__ import annotations
@@ -24,26 +25,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
 
 from emulator_process import emulator  # noqa: E402
-from rishw import config, logs, plans  # noqa: E402
+from toggling_plan import toggling_plan  # noqa: E402
+from rishw import config, logs  # noqa: E402
 from rishw.emulators.backdoor import BackdoorClient  # noqa: E402
 from rishw.priority import raise_thread_priority  # noqa: E402
 from rishw.session import SessionSpec, connect, run, sections_from_endpoints  # noqa: E402
 from rishw.session.angle_fit import AngleFit  # noqa: E402
-
-
-def toggling_plan(surface, steps: int, period_s: float, speed: float, start_deg: float) -> plans.Plan:
-    """STEPS steps, each flipping one row (row k % rows) between two tables, PERIOD apart."""
-    a, _ = surface.synthesize(0.0)
-    b = 1 - a
-    duration = steps * period_s
-    move = plans.Move(start_deg, start_deg + speed * duration, duration)
-    tables, table = [], a.copy()
-    for k in range(steps):
-        m = k % a.shape[0]
-        table = table.copy()
-        table[m] = b[m] if np.array_equal(table[m], a[m]) else a[m]
-        tables.append(table)
-    return plans.Plan.from_tables("toggle", a, (np.arange(steps) + 0.5) * period_s, tables, 1, move)
 
 
 def chamber_sections(ep: dict) -> dict:
@@ -122,6 +109,8 @@ def main() -> None:
     ap.add_argument("--speed", type=float, default=None, help="deg/s (default: the steps span 100 deg)")
     ap.add_argument("--load", action="store_true", help="two CPU-bound processes beside it")
     ap.add_argument("--baud", type=int, default=921600)
+    ap.add_argument("--timing", choices=("device", "host"), action="append",
+                    help="only this timing (repeatable; default both)")
     args = ap.parse_args()
     logs.configure(level="warning")
     speed = args.speed or 100.0 / (args.steps * args.period)
@@ -137,7 +126,7 @@ def main() -> None:
                 connect(chamber_sections(ep)) as inst, tempfile.TemporaryDirectory() as runs:
             plan = toggling_plan(cfg.surface, args.steps, args.period, speed, start)
             sections = chamber_sections(ep)
-            for timing in ("device", "host"):
+            for timing in args.timing or ("device", "host"):
                 spec = SessionSpec(name=f"bench-{timing}", plan="row-by-row", from_deg=start,
                                    to_deg=plan.move.to_deg, speed_deg_s=speed, timing=timing)
                 before = backdoor.call("latches")["count"]
@@ -157,7 +146,7 @@ def main() -> None:
         for hog in hogs:
             hog.kill()
     base = results["naive"]
-    for timing in ("device", "host"):
+    for timing in args.timing or ("device", "host"):
         r = results[timing]
         print(f"  {timing} timing vs the naive loop: latch error p99 {base['latch_p99_us'] / r['latch_p99_us']:.0f}x "
               f"smaller, angle error p99 {base['angle_p99_mdeg'] / r['angle_p99_mdeg']:.0f}x smaller")
