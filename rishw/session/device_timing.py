@@ -115,12 +115,12 @@ class DeviceTimedSteps(TimedSteps):
         slots = len({s.seq for s in pending})  # a booking of several steps takes one place
         todo = [s for s in window if s.seq is None and s.latched_us is None]
         while todo and slots < queue_room:  # in order: a later step never goes before an earlier one
-            batch = self._overdue(todo)
+            batch = self._overdue(todo, slots)
             todo = todo[len(batch):]
             self._book_batch(batch)
             slots += 1
 
-    def _overdue(self, todo: list) -> list:
+    def _overdue(self, todo: list, queued: int) -> list:
         """The next booking: one step, or, when the bookings fell behind (a stall), every step that
         can no longer be booked for its instant, together, so the run rejoins the plan at once
         instead of trailing it by the stall to the end (one SCHEDULE, one latch: the surface then
@@ -135,7 +135,7 @@ class DeviceTimedSteps(TimedSteps):
         if len(batch) > 1:
             log.warning("steps overdue: booked together, at the soonest instant",
                         steps=[batch[0].index, batch[-1].index],
-                        late_ms=round((soonest - batch[0].planned_ns) / 1e6, 1))
+                        late_ms=round((soonest - batch[0].planned_ns) / 1e6, 1), queued=queued)
         return batch
 
     def _book_batch(self, batch: list) -> None:

@@ -47,11 +47,14 @@ def stats(values) -> str:
 
 def judged(name: str, backdoor, before: int, source: str, planned_ns, theta, write_late_us=None, seqs=None,
            cpu_lost_us=None) -> dict:
-    """The true latches of the steps (by seq where known: not the start table's write)."""
-    latches = [e for e in backdoor.call("latches", since=before)["latches"] if e["source"] == source
-               and (seqs is None or e["seq"] in seqs)]
-    latches = latches[-len(planned_ns):]
-    true_ns = np.array([e["host_ns"] for e in latches])
+    """The true latches of the steps: by each step's seq where known (not the start table's
+    write; overdue steps booked together share one latch), else the last ones of the source."""
+    latches = [e for e in backdoor.call("latches", since=before)["latches"] if e["source"] == source]
+    if seqs is None:
+        true_ns = np.array([e["host_ns"] for e in latches[-len(planned_ns):]])
+    else:
+        by_seq = {e["seq"]: e["host_ns"] for e in latches}
+        true_ns = np.array([by_seq[q] for q in seqs if q in by_seq])
     n = len(true_ns)
     angles = backdoor.call("angles", times_ns=true_ns.tolist())["angles_deg"]
     latch_us = (true_ns - np.asarray(planned_ns[:n])) / 1e3
@@ -137,7 +140,7 @@ def main() -> None:
                 results[timing] = judged(f"{timing} timing", backdoor, before,
                                          "schedule" if timing == "device" else "write_rows",
                                          [s["scheduled_ns"] for s in steps], [s["angle_deg"] for s in steps], late,
-                                         {s["seq"] for s in steps}, lost)
+                                         [s["seq"] for s in steps], lost)
                 print(f"    late steps {result.summary['late_steps']}, rebooked or resent "
                       f"{sum(s.get('reschedules', 0) for s in steps)}; level readings lost "
                       f"{result.summary['lost_samples']} of {result.summary['samples']}; ended {result.summary['ended']}")
