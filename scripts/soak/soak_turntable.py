@@ -2,7 +2,7 @@
 beside it (a busy 2-core host), counting false trips: a lost link on our side, or the drive's
 heartbeat consumer stopping it (0x8130). A healthy host must see none.
 
-    python scripts/soak/soak_turntable.py [--minutes 10] [--hogs 2] [--pty]
+    python scripts/soak/soak_turntable.py [--minutes 10] [--hogs 2] [--pty] [--can-link]
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ def main() -> int:
     ap.add_argument("--hogs", type=int, default=2)
     ap.add_argument("--pty", action="store_true",
                     help="the emulated CAN adapter by its pty (default: its socket:// endpoint; see docs/turntable.md)")
+    ap.add_argument("--can-link", action="store_true", help="SYNC and the heartbeat from the CAN link process")
     args = ap.parse_args()
     logs.configure(level="warning")
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.hogs)]
@@ -37,7 +38,8 @@ def main() -> int:
         with emulator() as (ep, _), BackdoorClient(ep["backdoor"]) as backdoor:
             can = ep["turntable_can"]
             channel = can["channel"] if args.pty else can["channel_tcp"]
-            with Cia402Turntable(channel, node_id=can["node_id"], counts_per_deg=can["counts_per_deg"]) as tt:
+            with Cia402Turntable(channel, node_id=can["node_id"], counts_per_deg=can["counts_per_deg"],
+                                 can_link=args.can_link) as tt:
                 end = time.monotonic() + args.minutes * 60
                 target = 30.0
                 while time.monotonic() < end:
@@ -55,7 +57,7 @@ def main() -> int:
                             print(f"reset_fault failed: {exc2}", flush=True)
                             time.sleep(1)
                 drive = backdoor.call("drive")
-                print(f"{args.minutes:g} min, {args.hogs} CPU hogs: {moves} moves, {trips} false trips, "
+                print(f"{args.minutes:g} min, {args.hogs} CPU hogs, can_link {args.can_link}: {moves} moves, {trips} false trips, "
                       f"{tt.dropped_samples} positions dropped; host heartbeat at most "
                       f"{tt.heartbeat_max_late_ns / 1e6:.1f} ms late ({tt.cyclic_priority}), the drive heard it at most "
                       f"{drive['heartbeat_max_gap_ms']:.1f} ms apart (consumer {tt.consumer_ms} ms)")
