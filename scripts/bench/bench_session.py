@@ -141,6 +141,11 @@ def main() -> None:
                                          "schedule" if timing == "device" else "write_rows",
                                          [s["scheduled_ns"] for s in steps], [s["angle_deg"] for s in steps], late,
                                          [s["seq"] for s in steps], lost)
+                if timing == "host":  # why the latest writes were late (docs/session.md)
+                    worst = sorted(steps, key=lambda s: -s["lateness_us"])[:3]
+                    print("    latest writes      " + ", ".join(
+                        f"#{s['index']} {s['lateness_us']:.0f} us (handed over {s['handover_lead_us'] / 1e3:.0f} ms "
+                        f"ahead, CPU lost {s['cpu_lost_us']:.0f}, stolen {s['stolen_us']:.0f})" for s in worst))
                 print(f"    late steps {result.summary['late_steps']}, rebooked or resent "
                       f"{sum(s.get('reschedules', 0) for s in steps)}; level readings lost "
                       f"{result.summary['lost_samples']} of {result.summary['samples']}; ended {result.summary['ended']}")
