@@ -115,16 +115,16 @@ class DeviceTimedSteps(TimedSteps):
         slots = len({s.seq for s in pending})  # a booking of several steps takes one place
         todo = [s for s in window if s.seq is None and s.latched_us is None]
         while todo and slots < queue_room:  # in order: a later step never goes before an earlier one
-            batch = self._overdue(todo, slots)
+            batch, rows = self._overdue(todo, slots)
             todo = todo[len(batch):]
-            self._book_batch(batch)
+            self._book_batch(batch, rows)
             slots += 1
 
-    def _overdue(self, todo: list, queued: int) -> list:
+    def _overdue(self, todo: list, queued: int) -> tuple[list, dict]:
         """The next booking: one step, or, when the bookings fell behind (a stall), every step that
         can no longer be booked for its instant, together, so the run rejoins the plan at once
         instead of trailing it by the stall to the end (one SCHEDULE, one latch: the surface then
-        shows what their latches one after another would have left)."""
+        shows what their latches one after another would have left). Also the rows they change."""
         soonest = time.monotonic_ns() + int(MIN_LEAD_S * 1e9)
         batch, rows = [todo[0]], dict(todo[0].rows)
         for step in todo[1:]:
@@ -136,13 +136,10 @@ class DeviceTimedSteps(TimedSteps):
             log.warning("steps overdue: booked together, at the soonest instant",
                         steps=[batch[0].index, batch[-1].index],
                         late_ms=round((soonest - batch[0].planned_ns) / 1e6, 1), queued=queued)
-        return batch
+        return batch, rows
 
-    def _book_batch(self, batch: list) -> None:
+    def _book_batch(self, batch: list, rows: dict) -> None:
         fit = self.ris.clock
-        rows = {}
-        for step in batch:
-            rows.update(step.rows)
         with self.lock:  # the instant is taken with the port held: waiting for it makes no step late
             at_ns = max(batch[0].planned_ns, time.monotonic_ns() + int(MIN_LEAD_S * 1e9), self.last_booked_ns)
             try:
