@@ -5,6 +5,7 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -14,10 +15,29 @@ SESSION = {"name": "daemon-test", "plan": "row-by-row", "from_deg": 0.0, "to_deg
            "clock_history_s": 3.0}
 
 
-def start_daemon(tmp: Path, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "rishw", "daemon", "--emulated", "--socket", str(tmp / "d.sock"),
-                             "--runs", str(tmp / "runs"), *extra], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True)
+class DaemonProcess(subprocess.Popen):
+    """A daemon whose stderr is read as it comes: left unread, a pipe that filled (64 KB) would
+    block every thread of the daemon and of its runs that logs (a module logs about 15 KB today)."""
+
+    def __init__(self, args: list[str]) -> None:
+        super().__init__(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        self._lines: list[str] = []
+        self._reader = threading.Thread(target=self._lines.extend, args=(self.stderr,), daemon=True)
+        self._reader.start()
+
+    def stderr_text(self, timeout: float = 5.0) -> str:
+        """What it wrote; all of it once it has exited (its children may hold the pipe a while)."""
+        if self.poll() is not None:
+            self._reader.join(timeout)
+        return "".join(self._lines)
+
+
+def run_daemon(*args: str) -> DaemonProcess:
+    return DaemonProcess([sys.executable, "-m", "rishw", "daemon", *args])
+
+
+def start_daemon(tmp: Path, *extra: str) -> DaemonProcess:
+    return run_daemon("--emulated", "--socket", str(tmp / "d.sock"), "--runs", str(tmp / "runs"), *extra)
 
 
 def ready(proc: subprocess.Popen, sock: Path, timeout: float = 60.0) -> Client:
@@ -25,7 +45,7 @@ def ready(proc: subprocess.Popen, sock: Path, timeout: float = 60.0) -> Client:
     deadline = time.monotonic() + timeout
     client = Client(socket=str(sock))
     while time.monotonic() < deadline:
-        assert proc.poll() is None, proc.communicate()[1]
+        assert proc.poll() is None, proc.stderr_text()
         try:
             status = client.status()
             if all(s["connected"] for s in status["instruments"].values()):
@@ -36,14 +56,15 @@ def ready(proc: subprocess.Popen, sock: Path, timeout: float = 60.0) -> Client:
     raise AssertionError(f"the daemon was not ready within {timeout:g} s")
 
 
-def stop(proc: subprocess.Popen) -> str:
+def stop(proc: DaemonProcess) -> str:
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
     try:
-        return proc.communicate(timeout=30)[1]
+        proc.wait(timeout=30)
     except subprocess.TimeoutExpired:
         proc.kill()
-        return proc.communicate()[1]
+        proc.wait()
+    return proc.stderr_text()
 
 
 def turning(client: Client, backdoor, timeout: float = 60.0) -> None:

@@ -20,7 +20,7 @@ from emulator_process import emulator
 from rishw.client import Client, DaemonError
 from rishw.emulators.backdoor import BackdoorClient
 
-from daemon_process import SESSION, start_daemon, ready, stop, turning
+from daemon_process import SESSION, ready, run_daemon, start_daemon, stop, turning
 
 
 @pytest.fixture(scope="module")
@@ -135,9 +135,8 @@ def test_sigterm_mid_run_stops_the_table_completes_the_run_and_exits_0(tmp_path)
     """Against a chamber started apart (as a real one is), so its truth outlives the daemon."""
     config = tmp_path / "chamber.toml"
     with emulator("--chamber-config", str(config)) as (ep, _), BackdoorClient(ep["backdoor"]) as backdoor:
-        proc = subprocess.Popen([sys.executable, "-m", "rishw", "daemon", "--config", str(config), "--socket",
-                                 str(tmp_path / "d.sock"), "--runs", str(tmp_path / "runs")],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        proc = run_daemon("--config", str(config), "--socket", str(tmp_path / "d.sock"), "--runs",
+                                     str(tmp_path / "runs"))
         try:
             client = ready(proc, tmp_path / "d.sock")
             client.submit(session=SESSION | {"to_deg": 60.0})
@@ -145,8 +144,8 @@ def test_sigterm_mid_run_stops_the_table_completes_the_run_and_exits_0(tmp_path)
             turning(client, backdoor)
             t0 = time.monotonic()
             proc.send_signal(signal.SIGTERM)
-            err = proc.communicate(timeout=30)[1]
-            assert proc.returncode == 0, err
+            proc.wait(timeout=30)
+            assert proc.returncode == 0, proc.stderr_text()
             assert time.monotonic() - t0 < 5.0
             assert not backdoor.call("turntable")["moving"]
         finally:
@@ -218,9 +217,8 @@ def test_a_start_with_instruments_unplugged_reports_them_and_picks_them_up(tmp_p
     with emulator("--chamber-config", str(config)) as (ep, _), BackdoorClient(ep["backdoor"]) as backdoor:
         backdoor.call("unplug")
         backdoor.call("can_unplug")
-        proc = subprocess.Popen([sys.executable, "-m", "rishw", "daemon", "--config", str(config), "--socket",
-                                 str(tmp_path / "d.sock"), "--runs", str(tmp_path / "runs")],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        proc = run_daemon("--config", str(config), "--socket", str(tmp_path / "d.sock"), "--runs",
+                                     str(tmp_path / "runs"))
         try:
             client = Client(socket=str(tmp_path / "d.sock"))
             instruments = _until(lambda: _probed(client), "every instrument probed")

@@ -8,6 +8,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -198,6 +199,27 @@ def test_a_host_starved_of_its_interpreter_does_not_stop_the_drive(chamber):
         gaps_ms = [(b.t_ns - a.t_ns) / 1e6 for a, b in zip(samples, samples[1:])]
         assert sum(gaps_ms) > 900 and max(gaps_ms) < 3 * tt.sync_period_s * 1000, max(gaps_ms)
         tt.stop()
+
+
+def test_a_receive_thread_that_hands_nothing_on_stops_the_drive(chamber):
+    """With can_link the link process sees the drive and this process's keepalive, not whether
+    this process still takes its frames: a receive thread blocked (here in a listener; a log
+    line to a stderr nobody reads does the same) left the drive turning with nobody hearing it.
+    What this process has taken is watched as without the link: stale, the link is lost."""
+    endpoints, backdoor = chamber
+    with can_turntable(endpoints, can_link=True) as tt:
+        tt.run(10)
+        tt.wait_for(lambda s: s.angle_deg > 1.0, timeout=5)
+        release = threading.Event()
+        tt.add_listener(lambda sample: release.wait(10))  # canopen's receive thread, held
+        try:
+            wait_until(lambda: backdoor.call("turntable")["velocity_deg_s"] == 0, 5,
+                       "the drive kept turning while this process heard nothing")
+            assert tt.lost and tt.lost.startswith("no position from the drive"), tt.lost
+        finally:
+            release.set()
+        with pytest.raises(TurntableError, match="link lost"):
+            tt.run(5)
 
 
 def test_a_dead_can_link_process_is_a_lost_link_and_the_drive_stops(chamber):

@@ -104,10 +104,23 @@ class Supervision:
             self._link.tell(*msg)
 
     def _keepalive(self) -> None:
-        """Tells the link this process runs; raised priority where permitted (rishw.priority)."""
+        """Tells the link this process runs, and watches what this process has taken from the
+        link: the link sees the drive, not whether our receive thread still hands its frames on
+        (one blocked in a listener, or writing a log line to a stderr nobody reads, leaves this
+        process deaf while its keepalive goes on). Raised priority where permitted."""
         raise_thread_priority(fifo=20, why="CiA 402 host keepalive")
         period_s = min(self.heartbeat_ms, self.host_timeout_ms / 5) / 1000
+        last_ns = watch_from_ns = time.monotonic_ns()
         while self._running:
+            now = time.monotonic_ns()
+            if now - last_ns > 2 * period_s * 1e9:
+                # this whole process was frozen or starved (the link judges that by its keepalive):
+                # the receive thread gets stale_after_s to catch up on what came meanwhile
+                watch_from_ns = now + round(self.stale_after_s * 1e9)
+            last_ns = now
+            stream_age_s = (now - self._stream_ns) / 1e9
+            if self._sync_on and self.lost is None and now > watch_from_ns and stream_age_s > self.stale_after_s:
+                self._link_lost(f"no position from the drive for {stream_age_s * 1000:.0f} ms")
             try:
                 self._link.tell("alive")
             except can.CanError:
@@ -137,8 +150,9 @@ class Supervision:
             self._tell("lost")  # the link silences our heartbeat, if it did not find the loss itself
         except can.CanError:
             pass
-        self.log.error("turntable drive lost: quick stop sent, host heartbeat off", drive=self.name, why=why)
         threading.Thread(target=self._quick_stop_request, name="cia402-loss-stop", daemon=True).start()
+        # last: a log line can block (a stderr nobody reads), the stop must not wait for it
+        self.log.error("turntable drive lost: quick stop sent, host heartbeat off", drive=self.name, why=why)
 
     def _quick_stop_request(self) -> None:
         try:
