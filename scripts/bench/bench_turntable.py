@@ -9,7 +9,7 @@ positioner (polled `CP?` at 9600 baud):
   SYNC it answers (standard objects only, the default), ours from a drive-side sample-time
   object (0x2100) on a drive clock with an offset and a 50 ppm drift, and two baselines in the
   same run: stamped on arrival, and arrival less the median latency (the best a host can do
-  without SYNC instants);
+  without SYNC instants); the SYNC-stamped stream again through the CAN link process;
 - the velocity measured from the stream at 10 deg/s.
 Run: python scripts/bench/bench_turntable.py [--load] (--load: two CPU-bound processes beside it)
 """
@@ -98,6 +98,7 @@ def main() -> None:
     print(f"{time.strftime('%Y-%m-%d')}, {os.cpu_count()} cores, {'two CPU hogs beside it' if load else 'idle'}")
     try:
         can_run("CiA 402 over slcan, TPDO on SYNC, stamped from the SYNC it answers", ())
+        can_run("CiA 402, the same through the CAN link process (can_link)", (), can_link=True)
         with tempfile.TemporaryDirectory() as tmp:
             config = Path(tmp) / "drive.toml"
             config.write_text("[drive_emulator]\nsample_time_object = true\nclock_offset_us = 987654321\n"
