@@ -136,7 +136,7 @@ def test_sigterm_mid_run_stops_the_table_completes_the_run_and_exits_0(tmp_path)
     config = tmp_path / "chamber.toml"
     with emulator("--chamber-config", str(config)) as (ep, _), BackdoorClient(ep["backdoor"]) as backdoor:
         proc = run_daemon("--config", str(config), "--socket", str(tmp_path / "d.sock"), "--runs",
-                                     str(tmp_path / "runs"))
+                           str(tmp_path / "runs"))
         try:
             client = ready(proc, tmp_path / "d.sock")
             client.submit(session=SESSION | {"to_deg": 60.0})
@@ -218,7 +218,7 @@ def test_a_start_with_instruments_unplugged_reports_them_and_picks_them_up(tmp_p
         backdoor.call("unplug")
         backdoor.call("can_unplug")
         proc = run_daemon("--config", str(config), "--socket", str(tmp_path / "d.sock"), "--runs",
-                                     str(tmp_path / "runs"))
+                           str(tmp_path / "runs"))
         try:
             client = Client(socket=str(tmp_path / "d.sock"))
             instruments = _until(lambda: _probed(client), "every instrument probed")
