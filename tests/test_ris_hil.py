@@ -4,6 +4,7 @@ Every fault is survived: the driver recovers or raises a clear error, and the su
 ends in a state the host did not command without the host knowing.
 """
 
+import os
 import time
 
 import numpy as np
@@ -274,3 +275,14 @@ def test_the_clock_keeper_counts_only_the_history_a_fit_keeps(chamber):
                 assert keeper.history_s == 0.0
             keeper.wait_ready(0.3, 10)
             assert keeper.error is None and 0.3 <= keeper.history_s < 0.8
+
+
+def test_a_bridge_link_sends_each_frame_at_once(chamber):
+    """Over socket:// the driver turns Nagle's algorithm off (the kernel says so): with it a
+    host-timed frame waited for the ACK of the one before, milliseconds late."""
+    import socket
+
+    endpoints, _ = chamber
+    with RisController(endpoints["ris_tcp"]) as ris:
+        with socket.socket(fileno=os.dup(ris.port_fd())) as sock:
+            assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY)
