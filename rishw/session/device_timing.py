@@ -29,6 +29,11 @@ RESCHEDULE_US = 300.0  # a prediction that moved more than this rebooks what is 
 LOOP_S = 0.002
 
 
+def soonest_booking_ns() -> int:
+    """The earliest instant a booking made now can be for."""
+    return time.monotonic_ns() + int(MIN_LEAD_S * 1e9)
+
+
 class TimedSteps:
     """What both timings share: predictions, and the window of steps still to handle (from the
     first not yet latched to the first beyond the horizon; never the whole plan per loop)."""
@@ -125,7 +130,7 @@ class DeviceTimedSteps(TimedSteps):
         can no longer be booked for its instant, together, so the run rejoins the plan at once
         instead of trailing it by the stall to the end (one SCHEDULE, one latch: the surface then
         shows what their latches one after another would have left). Also the rows they change."""
-        soonest = time.monotonic_ns() + int(MIN_LEAD_S * 1e9)
+        soonest = soonest_booking_ns()
         batch, rows = [todo[0]], dict(todo[0].rows)
         for step in todo[1:]:
             if step.planned_ns >= soonest or len(self.ris.chunks(sorted({**rows, **step.rows}))) > 1:
@@ -141,19 +146,19 @@ class DeviceTimedSteps(TimedSteps):
     def _book_batch(self, batch: list, rows: dict) -> None:
         fit = self.ris.clock
         with self.lock:  # the instant is taken with the port held: waiting for it makes no step late
-            at_ns = max(batch[0].planned_ns, time.monotonic_ns() + int(MIN_LEAD_S * 1e9), self.last_booked_ns)
+            at_ns = max(batch[0].planned_ns, soonest_booking_ns(), self.last_booked_ns)
             try:
-                seq = self.ris.schedule(int(round(fit.device_us(at_ns))), rows).seq
+                seq = self.ris.schedule(round(fit.device_us(at_ns)), rows).seq
             except RisNakError as exc:
                 if exc.code != fp.NakCode.TIME_PAST:
                     raise
                 # the request reached the device after its instant (a retransmission, a stall):
                 # booked again, further ahead, and counted late; never dropped
                 at_ns = time.monotonic_ns() + int(3 * MIN_LEAD_S * 1e9)
-                seq = self.ris.schedule(int(round(fit.device_us(at_ns))), rows).seq
+                seq = self.ris.schedule(round(fit.device_us(at_ns)), rows).seq
                 log.warning("step booked too late for the device; booked again", step=batch[0].index)
         self.last_booked_ns = at_ns  # the next booking is not for an earlier instant
-        t_us = int(round(fit.device_us(at_ns)))
+        t_us = round(fit.device_us(at_ns))
         for step in batch:
             step.late = step.late or at_ns > step.planned_ns
             step.seq, step.scheduled_ns, step.scheduled_us = seq, at_ns, t_us

@@ -84,14 +84,21 @@ class Supervision:
             seen = self._drive_heartbeat_ns
             if seen is None:
                 continue
-            age_ms = (time.monotonic_ns() - seen) / 1e6
-            stream_age_s = (time.monotonic_ns() - self._stream_ns) / 1e9
+            now = time.monotonic_ns()
+            age_ms = (now - seen) / 1e6
             if age_ms > self.drive_timeout_ms:
                 self._link_lost(f"no heartbeat from the drive for {age_ms:.0f} ms")
-            elif self._sync_on and stream_age_s > self.stale_after_s:
-                self._link_lost(f"no position from the drive for {stream_age_s * 1000:.0f} ms")
-            elif self.lost and not self._heartbeat_on and seen > self.lost_ns:
+            elif not self._stream_stopped(now) and self.lost and not self._heartbeat_on and seen > self.lost_ns:
                 self._heard_again()
+
+    def _stream_stopped(self, now: int) -> bool:
+        """No position processed for stale_after_s while SYNC is on: the drive, the bus or our
+        receive thread is gone, and the link is lost."""
+        age_s = (now - self._stream_ns) / 1e9
+        if not (self._sync_on and age_s > self.stale_after_s):
+            return False
+        self._link_lost(f"no position from the drive for {age_s * 1000:.0f} ms")
+        return True
 
     def _heard_again(self) -> None:
         self._heartbeat_on = True
@@ -118,9 +125,8 @@ class Supervision:
                 # the receive thread gets stale_after_s to catch up on what came meanwhile
                 watch_from_ns = now + round(self.stale_after_s * 1e9)
             last_ns = now
-            stream_age_s = (now - self._stream_ns) / 1e9
-            if self._sync_on and self.lost is None and now > watch_from_ns and stream_age_s > self.stale_after_s:
-                self._link_lost(f"no position from the drive for {stream_age_s * 1000:.0f} ms")
+            if self.lost is None and now > watch_from_ns:
+                self._stream_stopped(now)
             try:
                 self._link.tell("alive")
             except can.CanError:
