@@ -265,3 +265,36 @@ def test_a_controller_without_a_capability_refuses_what_it_lacks():
     assert isinstance(one(device, fp.ReadRow(row=0, staged=False, seq=20)), fp.RowData)
     assert isinstance(one(device, fp.Latch(seq=21)), fp.Ack), "what it has still works"
     assert device.world.table()[0].all()
+
+
+def test_a_late_reader_still_gets_each_frames_own_arrival():
+    """The emulated bridge's stamper process reads each frame as it comes, so each keeps the
+    kernel's stamp of its own arrival however late the emulator's thread reads (before: the
+    kernel merged a segment into the unread one before it, and both had the second's arrival)."""
+    import select
+    import socket
+
+    from rishw.emulators.ports import TcpPort
+
+    port = TcpPort()
+    host = socket.create_connection(("127.0.0.1", port.port))
+    try:
+        while port.client is None:  # the accept
+            select.select(port.fds(), [], [], 1.0)
+            port.read(port.fds()[0])
+        host.sendall(fp.DELIMITER)  # through the stamper and back: it runs
+        assert select.select(port.fds(), [], [], 10.0)[0] and port.read(port.fds()[0]) == fp.DELIMITER
+        first, second = fp.encode(fp.Info(seq=1)), fp.encode(fp.Info(seq=2))
+        host.sendall(first)
+        time.sleep(0.05)
+        between_ns = time.monotonic_ns()
+        host.sendall(second)
+        time.sleep(0.05)  # the emulator's thread reads late: both frames wait
+        fd = port.fds()[0]
+        assert select.select([fd], [], [], 5.0)[0] and port.read(fd) == first and port.rx_ns < between_ns
+        assert select.select([fd], [], [], 5.0)[0] and port.read(fd) == second and port.rx_ns >= between_ns
+        host.close()
+        assert select.select([fd], [], [], 5.0)[0] and port.read(fd) is None, "the host closed"
+    finally:
+        host.close()
+        port.close()

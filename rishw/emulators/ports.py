@@ -3,20 +3,21 @@
 
 Each port keeps `rx_ns`, the CLOCK_MONOTONIC instant the bytes of its last read arrived: what a
 UART or a CAN controller stamps in hardware. Over TCP it is the kernel's receive timestamp
-(SO_TIMESTAMPNS), so a busy emulator that reads late still acts at the arrival; a pty has none,
-and its stamp is the read's own (late by whatever delayed the reading thread).
+(SO_TIMESTAMPNS) of a read by a process that does nothing else (rishw.emulators.stamper), so a
+busy emulator that reads late still acts at the arrival; a pty has none, and its stamp is the
+read's own (late by whatever delayed the reading thread).
 """
 
 from __future__ import annotations
 
 import os
 import socket
-import struct
+import subprocess
+import sys
 import time
 import tty
 
-SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux; SCM_TIMESTAMPNS has the same value
-TIMESPEC = struct.Struct("@qq")
+from rishw.emulators import stamper
 
 
 class PtyPort:
@@ -89,7 +90,10 @@ class PtyPort:
 
 
 class TcpPort:
-    """TCP loopback: one host connection at a time, at the same port across unplug and plug."""
+    """TCP loopback: one host connection at a time, at the same port across unplug and plug.
+
+    The host's bytes are read by the stamper process (rishw.emulators.stamper), which stamps
+    each read on arrival however busy the emulator is; this side reads its records."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0) -> None:
         self.host = host
@@ -97,6 +101,12 @@ class TcpPort:
         self.listener: socket.socket | None = None
         self.client: socket.socket | None = None
         self.rx_ns = time.monotonic_ns()
+        self._stamps, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        self._stamper = subprocess.Popen([sys.executable, "-m", "rishw.emulators.stamper", str(theirs.fileno())],
+                                         pass_fds=(theirs.fileno(),))
+        theirs.close()
+        self._stamps.setblocking(False)
+        self._generation = 0  # of the connection: records of an earlier one are stale
         self.plug()
 
     @property
@@ -127,14 +137,16 @@ class TcpPort:
     def _drop_client(self) -> None:
         if self.client is not None:
             try:
-                self.client.close()
-            finally:
-                self.client = None
+                self.client.shutdown(socket.SHUT_RDWR)  # the stamper's copy of it too
+            except OSError:
+                pass
+            self.client.close()
+            self.client = None
 
     def fds(self) -> list[int]:
         if not self.plugged:
             return []
-        return [self.client.fileno()] if self.client is not None else [self.listener.fileno()]
+        return [self._stamps.fileno()] if self.client is not None else [self.listener.fileno()]
 
     def read(self, fd: int) -> bytes | None:
         """Bytes waiting; None when the host closed its connection."""
@@ -145,23 +157,22 @@ class TcpPort:
                 return b""
             conn.setblocking(False)
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            try:
-                conn.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
-            except OSError:
-                pass  # no kernel stamps: the read's own instant
+            self._generation += 1
+            socket.send_fds(self._stamps, [stamper.HANDOVER.pack(b"c", self._generation)], [conn.fileno()])
             self.client = conn
             return b""
         try:
-            data, ancillary, _, _ = self.client.recvmsg(65536, socket.CMSG_SPACE(TIMESPEC.size))
+            record = self._stamps.recv(stamper.HEADER.size + stamper.READ_SIZE)
         except BlockingIOError:
             return b""
-        except OSError:
-            data, ancillary = b"", []
-        if not data:
+        rx_ns, generation = stamper.HEADER.unpack_from(record)
+        if generation != self._generation:
+            return b""  # of a connection already dropped
+        if len(record) == stamper.HEADER.size:
             self._drop_client()
             return None
-        self.rx_ns = _arrival_ns(ancillary)
-        return data
+        self.rx_ns = rx_ns
+        return record[stamper.HEADER.size:]
 
     def write(self, data: bytes) -> None:
         if self.client is not None:
@@ -174,33 +185,9 @@ class TcpPort:
 
     def close(self) -> None:
         self.unplug()
-
-
-def _arrival_ns(ancillary) -> int:
-    """The kernel's stamp of the last bytes read (CLOCK_REALTIME), as CLOCK_MONOTONIC; now if none.
-    For bytes of several segments read at once it is the last segment's arrival."""
-    now = time.monotonic_ns()
-    for level, kind, data in ancillary:
-        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= TIMESPEC.size:
-            sec, nsec = TIMESPEC.unpack_from(data)
-            return min(now, sec * 1_000_000_000 + nsec - realtime_offset_ns())
-    return now
-
-
-_offset = (0, None)  # (when measured, CLOCK_REALTIME - CLOCK_MONOTONIC)
-
-
-def realtime_offset_ns() -> int:
-    """CLOCK_REALTIME less CLOCK_MONOTONIC, read afresh at every call (so a step of the wall clock
-    counts at once) from adjacent readings; a thread preempted between them would shift the stamp
-    by the preemption, so an interrupted reading is tried again, and the last good one used if
-    five are."""
-    global _offset
-    for _ in range(5):
-        before, real, after = time.monotonic_ns(), time.time_ns(), time.monotonic_ns()
-        if after - before < 20_000:
-            _offset = (after, real - (before + after) // 2)
-            return _offset[1]
-    if _offset[1] is None:
-        return real - (before + after) // 2
-    return _offset[1]
+        self._stamps.close()  # the stamper ends with it
+        try:
+            self._stamper.wait(timeout=2.0)
+        except subprocess.TimeoutExpired:
+            self._stamper.kill()
+            self._stamper.wait()
