@@ -298,3 +298,47 @@ def test_a_late_reader_still_gets_each_frames_own_arrival():
     finally:
         host.close()
         port.close()
+
+
+def test_a_measurement_waits_for_a_frame_that_arrived_before_its_instants(monkeypatch):
+    """A frame that latches is acted on at its modelled instant (its arrival, the wire, the
+    processing) even when the emulator's thread reads it late and a power-meter reading of the
+    instants after it comes first (before: the reading went on and the latch was pushed past it)."""
+    import socket
+    import threading
+
+    from rishw.emulators import world as world_mod
+    from rishw.emulators.ports import TcpPort
+
+    monkeypatch.setattr(world_mod, "SWITCH_WAIT_S", 10.0)  # the wait ends by the frame, not the timeout
+    world = World()
+    device = RisDevice(world, DeviceClock())
+    port = TcpPort()
+    frontend = RisFrontend(device, ports=[port], baud=921600)
+    frontend.start()
+    host = socket.create_connection(("127.0.0.1", port.port))
+    try:
+        frontend.call(lambda: None)  # round the loop once
+        while port.client is None:
+            time.sleep(0.01)
+        held, release = threading.Event(), threading.Event()
+        blocker = threading.Thread(target=frontend.call, args=(lambda: (held.set(), release.wait(5)),))
+        blocker.start()
+        assert held.wait(5), "the front-end's thread is held"
+        frame = fp.encode(fp.WriteRow(row=0, data=ROW1, latch=True, seq=3))
+        sent_ns = time.monotonic_ns()
+        host.sendall(frame)
+        modelled_ns = sent_ns + len(frame) * frontend.byte_ns + frontend.processing_ns
+        reading = threading.Thread(target=world.levels_db, args=([modelled_ns + 2_000_000],))
+        reading.start()
+        time.sleep(0.05)
+        assert reading.is_alive(), "the reading waits for the frame"
+        release.set()
+        reading.join(10)
+        blocker.join(10)
+        latch = world.latches[-1]
+        assert latch["source"] == "write_row" and 0 <= latch["host_ns"] - modelled_ns < 500_000
+    finally:
+        release.set()
+        host.close()
+        frontend.stop()

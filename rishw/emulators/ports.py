@@ -67,6 +67,10 @@ class PtyPort:
     def fds(self) -> list[int]:
         return [self.master] if self.plugged else []
 
+    def input_fds(self) -> list[int]:
+        """Where bytes from the host may wait unread."""
+        return self.fds()
+
     def read(self, fd: int) -> bytes | None:
         """Bytes waiting (b"" if none); None never (a pty master does not see the host close)."""
         try:
@@ -147,6 +151,11 @@ class TcpPort:
         if not self.plugged:
             return []
         return [self._stamps.fileno()] if self.client is not None else [self.listener.fileno()]
+
+    def input_fds(self) -> list[int]:
+        """Where bytes from the host may wait unread: also the connection, before the stamper reads."""
+        client = self.client
+        return self.fds() + ([client.fileno()] if client is not None else [])
 
     def read(self, fd: int) -> bytes | None:
         """Bytes waiting; None when the host closed its connection."""

@@ -15,6 +15,7 @@ import itertools
 import os
 import queue
 import random
+import select
 import time
 from concurrent.futures import Future
 
@@ -61,6 +62,7 @@ class RisFrontend(SelectLoop):
 
     # ------------------------------------------------------------------ control (any thread)
     def start(self) -> None:
+        self.device.world.input_waiting = self._input_waiting
         self.start_threads((self._loop, "ris-frontend"))
 
     def stop(self) -> None:
@@ -91,7 +93,7 @@ class RisFrontend(SelectLoop):
                         self._receive(p, fd, woke)
             self._run_due()
             self._run_commands()  # a backdoor request happens now, after everything due before it
-            self.device.world.announce_switch(self.device.next_due_ns())
+            self.device.world.announce_switch(self._next_switch_ns())
 
     def _run_commands(self) -> None:
         while True:
@@ -103,6 +105,22 @@ class RisFrontend(SelectLoop):
                 fut.set_result(fn(*args))
             except Exception as exc:  # reported to the caller, never kills the loop
                 fut.set_exception(exc)
+
+    def _next_switch_ns(self) -> int | None:
+        """The soonest instant this controller may switch the surface: its next timed latch, or a
+        frame received and not yet acted on (it may latch), for the World's measurements to wait for."""
+        times = [due for due, _, kind, _, _ in self._actions if kind == "frame"]
+        latch = self.device.next_due_ns()
+        if latch is not None:
+            times.append(latch)
+        return min(times) if times else None
+
+    def _input_waiting(self) -> bool:
+        """Whether bytes from the host wait unread (any thread: the World's measurements ask)."""
+        try:
+            return bool(select.select([fd for p in self.ports for fd in p.input_fds()], [], [], 0)[0])
+        except (OSError, ValueError):  # a port closed meanwhile
+            return False
 
     def _next_deadline(self) -> int | None:
         """When the loop must be awake: early enough to spin to the next action or latch."""

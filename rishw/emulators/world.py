@@ -9,6 +9,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 
 import numpy as np
 
@@ -21,6 +22,7 @@ LONG_ANGLES = 60_000  # 10 minutes of turntable angles at 100 per second, for th
 REACH_NS = 20_000_000_000  # how far back a measurement may ask: the angle history's span too
 MAX_SWITCHES = 50_000  # kept besides, whatever their age: the memory bound at any latch rate
 LATCH_LOG = 50_000  # the backdoor's log of the latest changes of the true surface
+SWITCH_WAIT_S = 0.05  # the longest a measurement waits for a switch due before its instants
 SWITCH_AFTER_SEEN_NS = 1000  # a switch moved past what was seen goes this much later: the surface's
                              # times are float seconds, which cannot tell 1 ns apart after 52 days
 
@@ -48,6 +50,8 @@ class World:
         # this emulator's thread can be late, and must not have its latch pushed by a reading)
         self._switch_due_ns: int | None = None
         self._switches = threading.Condition()
+        # and whether bytes from the host wait unread (a frame that may latch, its arrival past)
+        self.input_waiting: Callable[[], bool] = lambda: False
 
     def step_axis(self, host_ns: int | None = None) -> None:
         """Advance the turntable and remember where it was, for measurements of the recent past."""
@@ -64,9 +68,10 @@ class World:
             self._switch_due_ns = host_ns
             self._switches.notify_all()
 
-    def _wait_for_switches(self, until_ns: int, timeout_s: float = 0.05) -> None:
+    def _wait_for_switches(self, until_ns: int) -> None:
         with self._switches:
-            self._switches.wait_for(lambda: self._switch_due_ns is None or self._switch_due_ns > until_ns, timeout_s)
+            self._switches.wait_for(lambda: (self._switch_due_ns is None or self._switch_due_ns > until_ns)
+                                    and not self.input_waiting(), SWITCH_WAIT_S)
 
     def levels_db(self, times_ns) -> np.ndarray:
         """Level toward the terminal at each instant (transients included), relative to the
