@@ -37,18 +37,20 @@ class HostTimedSteps(TimedSteps):
         self._proc: subprocess.Popen | None = None
 
     def start(self) -> None:
-        """The step process, started before the rotation: an interpreter starting on a busy host
-        takes hundreds of ms, and at 10 deg/s the pre-roll is half a second."""
+        """Every frame encoded and the step process started, before the rotation: on a busy host
+        each takes hundreds of ms (encoding 2000 steps: 0.40 s measured beside two CPU hogs; in
+        the run, the first 67 steps were late), and at 10 deg/s the pre-roll is half a second."""
+        with self.lock:
+            prepared = self.ris.prepare(self.run.plan).steps
+        if len(prepared) != len(self.steps):
+            raise RisError("the prepared frames do not match the plan's steps")
+        for step, frame in zip(self.steps, prepared):
+            step.seq = frame.seq
+            self.prepared[step.index] = frame
         self._proc, self._commands, self._replies = self._start()
 
     def execute(self, deadline_s: float) -> None:
-        with self.run.inst.keeper.port_lock:
-            prepared = self.ris.prepare(self.run.plan).steps  # every frame encoded before the first is due
-            if len(prepared) != len(self.steps):
-                raise RisError("the prepared frames do not match the plan's steps")
-            for step, frame in zip(self.steps, prepared):
-                step.seq = frame.seq
-                self.prepared[step.index] = frame
+        with self.lock:
             try:
                 self._steps(self._commands, self._replies, deadline_s)
                 self._commands.write(json.dumps({"end": True}) + "\n")
