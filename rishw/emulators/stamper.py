@@ -4,8 +4,8 @@ as a UART's receive FIFO with a hardware timestamp would.
 
 Why a process: the kernel merges a TCP segment into the one still unread before it and keeps
 the later stamp, so a reader that falls one frame behind gives the first frame the second's
-arrival (measured beside two CPU hogs: 1.8 % of host-timed 5 ms steps latched 0.3-5 ms late in
-the emulator's model while written on time). The emulator's threads share one interpreter with
+arrival (beside two CPU hogs, 16-36 of 2000 host-timed 5 ms steps were modelled 0.3-5 ms
+late while written on time). The emulator's threads share one interpreter with
 every emulated instrument and fall behind under load; this process does nothing else and runs
 at SCHED_FIFO where permitted.
 
