@@ -326,9 +326,13 @@ def test_a_measurement_waits_for_a_frame_that_arrived_before_its_instants(monkey
         blocker.start()
         assert held.wait(5), "the front-end's thread is held"
         frame = fp.encode(fp.WriteRow(row=0, data=ROW1, latch=True, seq=3))
-        sent_ns = time.monotonic_ns()
-        host.sendall(frame)
-        modelled_ns = sent_ns + len(frame) * frontend.byte_ns + frontend.processing_ns
+        before_ns = time.monotonic_ns()
+        host.sendall(frame)  # the kernel stamps its arrival between before_ns and after_ns
+        after_ns = time.monotonic_ns()
+        model_ns = len(frame) * frontend.byte_ns + frontend.processing_ns
+        modelled_ns = after_ns + model_ns
+        while time.monotonic_ns() < modelled_ns + 2_000_000:  # a reading is of instants past
+            time.sleep(0.001)
         reading = threading.Thread(target=world.levels_db, args=([modelled_ns + 2_000_000],))
         reading.start()
         time.sleep(0.05)
@@ -337,7 +341,8 @@ def test_a_measurement_waits_for_a_frame_that_arrived_before_its_instants(monkey
         reading.join(10)
         blocker.join(10)
         latch = world.latches[-1]
-        assert latch["source"] == "write_row" and 0 <= latch["host_ns"] - modelled_ns < 500_000
+        assert latch["source"] == "write_row"
+        assert before_ns + model_ns - 50_000 <= latch["host_ns"] <= after_ns + model_ns + 50_000, "at its arrival"
     finally:
         release.set()
         host.close()

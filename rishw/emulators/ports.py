@@ -107,7 +107,8 @@ class TcpPort:
         self.rx_ns = time.monotonic_ns()
         self._stamps, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         self._stamper = subprocess.Popen([sys.executable, "-m", "rishw.emulators.stamper", str(theirs.fileno())],
-                                         pass_fds=(theirs.fileno(),))
+                                         pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL,
+                                         stdout=subprocess.DEVNULL)
         theirs.close()
         self._stamps.setblocking(False)
         self._generation = 0  # of the connection: records of an earlier one are stale
@@ -126,6 +127,8 @@ class TcpPort:
             return
         s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        # stamps from the first segment on (a connection inherits it), however late the stamper starts
+        s.setsockopt(socket.SOL_SOCKET, stamper.SO_TIMESTAMPNS, 1)
         s.bind((self.host, self.port))
         s.listen(1)
         s.setblocking(False)
@@ -139,13 +142,13 @@ class TcpPort:
             self.listener = None
 
     def _drop_client(self) -> None:
-        if self.client is not None:
+        client, self.client = self.client, None  # the backdoor's unplug and the reading thread race here
+        if client is not None:
             try:
-                self.client.shutdown(socket.SHUT_RDWR)  # the stamper's copy of it too
+                client.shutdown(socket.SHUT_RDWR)  # the stamper's copy of it too
             except OSError:
                 pass
-            self.client.close()
-            self.client = None
+            client.close()
 
     def fds(self) -> list[int]:
         if not self.plugged:

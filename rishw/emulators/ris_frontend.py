@@ -87,10 +87,13 @@ class RisFrontend(SelectLoop):
             timeout = 1.0 if deadline is None else min(1.0, max(0.0, (deadline - now) / 1e9))
             readable = self.wait([fd for p in self.ports for fd in p.fds()], timeout)
             woke = time.monotonic_ns()  # bytes became readable no later than this
-            for p in self.ports:
-                for fd in p.fds():
-                    if fd in readable:
-                        self._receive(p, fd, woke)
+            if readable:
+                with self.device.world.taking_input():
+                    for p in self.ports:
+                        for fd in p.fds():
+                            if fd in readable:
+                                self._receive(p, fd, woke)
+                    self.device.world.announce_switch(self._next_switch_ns())
             self._run_due()
             self._run_commands()  # a backdoor request happens now, after everything due before it
             self.device.world.announce_switch(self._next_switch_ns())

@@ -72,21 +72,31 @@ def run(control_fd: int) -> None:
     control = socket.socket(fileno=control_fd)
     conn, generation = None, 0
     while True:
-        readable, _, _ = select.select([control] + ([conn] if conn else []), [], [])
+        readable, _, _ = select.select([control] + ([conn] if conn is not None else []), [], [])
         if conn is not None and conn in readable:
             try:
-                data, ancillary, _, _ = conn.recvmsg(READ_SIZE, socket.CMSG_SPACE(TIMESPEC.size))
+                # peeked, handed on, then taken: the bytes are always in the connection or in a
+                # record, so the emulator can tell a reading to wait for them (World.input_waiting)
+                data, ancillary, _, _ = conn.recvmsg(READ_SIZE, socket.CMSG_SPACE(TIMESPEC.size), socket.MSG_PEEK)
             except BlockingIOError:
                 data, ancillary = None, []
             except OSError:
                 data, ancillary = b"", []
             if data is not None:
-                control.send(HEADER.pack(arrival_ns(ancillary), generation) + data)
+                try:
+                    control.send(HEADER.pack(arrival_ns(ancillary), generation) + data)
+                    if data:
+                        conn.recv(len(data))
+                except OSError:
+                    return  # the emulator is gone
                 if not data:
                     conn.close()
                     conn = None
         if control in readable:
-            msg, fds, _, _ = socket.recv_fds(control, HANDOVER.size, 1)
+            try:
+                msg, fds, _, _ = socket.recv_fds(control, HANDOVER.size, 1)
+            except OSError:
+                return  # the emulator is gone
             if not msg:
                 return  # the emulator is gone
             if not fds:

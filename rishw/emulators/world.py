@@ -68,6 +68,11 @@ class World:
             self._switch_due_ns = host_ns
             self._switches.notify_all()
 
+    def taking_input(self) -> threading.Condition:
+        """Held by a front-end while it takes bytes from the host and announces what they ask, so a
+        measurement waiting meanwhile sees them either waiting or announced, never neither."""
+        return self._switches
+
     def _wait_for_switches(self, until_ns: int) -> None:
         with self._switches:
             self._switches.wait_for(lambda: (self._switch_due_ns is None or self._switch_due_ns > until_ns)
