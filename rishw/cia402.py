@@ -58,6 +58,11 @@ ERROR_TEXT = {
 PDO_COUNT = 4
 
 
+def fault_text(code: int) -> str:
+    """An error code (0x603F, EMCY) as the driver reports it."""
+    return f"0x{code:04X} {ERROR_TEXT.get(code, 'drive fault')}"
+
+
 def _var(name: str, index: int, sub: int, dtype: int, access: str = "rw", default: int = 0,
          pdo: bool = False) -> ODVariable:
     v = ODVariable(name, index, sub)
