@@ -85,10 +85,12 @@ def run(control_fd: int) -> None:
             if data is not None:
                 try:
                     control.send(HEADER.pack(arrival_ns(ancillary), generation) + data)
-                    if data:
-                        conn.recv(len(data))
                 except OSError:
                     return  # the emulator is gone
+                try:
+                    conn.recv(len(data))
+                except OSError:
+                    pass  # reset meanwhile (its bytes with it): the next peek says so
                 if not data:
                     conn.close()
                     conn = None
