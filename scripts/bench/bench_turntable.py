@@ -9,7 +9,8 @@ positioner (polled `CP?` at 9600 baud):
   SYNC it answers (standard objects only, the default), ours from a drive-side sample-time
   object (0x2100) on a drive clock with an offset and a 50 ppm drift, and two baselines in the
   same run: stamped on arrival, and arrival less the median latency (the best a host can do
-  without SYNC instants); the SYNC-stamped stream again through the CAN link process;
+  without SYNC instants); the SYNC-stamped stream again through the CAN link process, and over
+  the emulated TCP bridge (the adapter's bytes read by its stamper process);
 - the velocity measured from the stream at 10 deg/s.
 Run: python scripts/bench/bench_turntable.py [--load] (--load: two CPU-bound processes beside it)
 """
@@ -73,10 +74,10 @@ def report(name, samples, speed, true_sample_ns=None):
           f"rms position residual {np.sqrt(np.mean(resid ** 2)) * 1e3:.2f} mdeg")
 
 
-def can_run(name: str, emulator_args: tuple, **driver) -> None:
+def can_run(name: str, emulator_args: tuple, channel: str = "channel", **driver) -> None:
     with emulator(*emulator_args) as (ep, _), BackdoorClient(ep["backdoor"]) as backdoor:
         can = ep["turntable_can"]
-        with Cia402Turntable(can["channel"], node_id=can["node_id"], counts_per_deg=can["counts_per_deg"],
+        with Cia402Turntable(can[channel], node_id=can["node_id"], counts_per_deg=can["counts_per_deg"],
                              **driver) as tt:
             samples = []
             tt.run(10.0)
@@ -99,6 +100,8 @@ def main() -> None:
     try:
         can_run("CiA 402 over slcan, TPDO on SYNC, stamped from the SYNC it answers", ())
         can_run("CiA 402, the same through the CAN link process (can_link)", (), can_link=True)
+        can_run("CiA 402, the same over the TCP bridge (socket://, as the session's emulated chamber)", (),
+                channel="channel_tcp")
         with tempfile.TemporaryDirectory() as tmp:
             config = Path(tmp) / "drive.toml"
             config.write_text("[drive_emulator]\nsample_time_object = true\nclock_offset_us = 987654321\n"
