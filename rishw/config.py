@@ -25,7 +25,7 @@ SCHEMA: dict[str, tuple[str, ...]] = {
     "link": ("tx_power_dbm", "terminal_gain_dbi", "distance_m", "losses_db"),
     "transient": ("switch_time_s", "droop_per_flip", "recovery_s", "margin_min", "margin_max",
                   "unbiased_amplitude", "seed", "enabled"),
-    "ris": ("port", "baud", "timeout_s", "retries", "reconnect_s", "processing_delay_s"),
+    "ris": ("port", "baud", "timeout_s", "retries", "reconnect_s", "processing_delay_s", "step_cpus"),
     "powermeter": ("resource", "backend", "timeout_ms"),
     "turntable": ("kind", "channel", "interface", "bitrate", "node_id", "counts_per_deg", "gear_ratio", "port", "baud",
                   "min_deg", "max_deg", "max_speed_deg_s", "speed_presets", "sync_period_s", "heartbeat_ms",

@@ -13,6 +13,7 @@ import pytest
 from emulator_process import emulator
 from rishw import config
 from rishw.emulators.backdoor import BackdoorClient
+from rishw.errors import ConfigError
 from rishw.session import SessionSpec, connect, run, sections_from_endpoints
 from rishw.session.analysis import samples_from_readings
 from rishw.store import read_run
@@ -115,6 +116,14 @@ def test_host_timing_writes_each_step_on_its_deadline(chamber, tmp_path):
     true_angle = np.array(backdoor.call("angles", times_ns=[e["host_ns"] for e in latches])["angles_deg"])
     assert np.median(np.abs(true_angle - [st["angle_deg"] for st in steps])) <= ANGLE_MEDIAN_DEG
     assert s["collapse_events"] == 0
+
+
+def test_step_cpus_it_may_not_use_are_refused_before_anything_moves(chamber, tmp_path):
+    inst, backdoor = chamber
+    at_deg = backdoor.call("turntable")["position_deg"]
+    with pytest.raises(ConfigError, match=r"^\[ris\] step_cpus = \[4096\]: .*nothing moved$"):
+        run(SessionSpec(name="t", timing="host"), config.load(None), inst, tmp_path, {"ris": {"step_cpus": [4096]}})
+    assert backdoor.call("turntable")["position_deg"] == at_deg and not any(tmp_path.iterdir())
 
 
 def test_device_timing_rejoins_the_plan_after_a_stall(chamber, tmp_path):

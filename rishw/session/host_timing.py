@@ -1,9 +1,10 @@
-"""Host timing, for controllers without a timed latch queue: the step process
-(rishw.realtime.step_process) writes each step's prepared WRITE_ROWS-and-latch frame at its
-deadline; this side predicts the deadlines, hands them over ahead, and reads and checks every
-acknowledgement (its t_us is the latch instant, in the device clock).
+"""Host timing, for controllers without a timed latch queue: the step processes
+(rishw.realtime.step_process, one on each of two CPUs, either writing a step) write
+each step's prepared WRITE_ROWS-and-latch frame at its deadline; this side predicts the
+deadlines, hands them over ahead, and reads and checks every acknowledgement (its t_us is the
+latch instant, in the device clock).
 
-While the steps run, the step process is the port's only writer: the session holds the port
+While the steps run, the step processes are the port's only writers: the session holds the port
 lock (the clock keeper pauses; its fit carries the ~2 s of a run) and only reads.
 """
 
@@ -19,6 +20,7 @@ import time
 import structlog
 
 from rishw.drivers.ris import RisError
+from rishw.errors import ConfigError
 from rishw.session.device_timing import LOOP_S, MIN_LEAD_S, RESCHEDULE_US, TimedSteps
 
 log = structlog.get_logger("rishw.session")
@@ -27,14 +29,31 @@ READY_TIMEOUT_S = 10.0
 LATE_WRITE_NS = 50_000  # a write this long after its deadline is a late step (the target: 99 % within it)
 
 
+def step_cpus(settings: dict) -> list[int]:
+    """`[ris] step_cpus`, checked: the CPUs of the step processes (an isolated CPU of a chamber
+    host, say); by default the last two this process may run on, or its one."""
+    allowed = sorted(os.sched_getaffinity(0))
+    cpus = settings.get("step_cpus")
+    if cpus is None:
+        return allowed[-2:]
+    if (not isinstance(cpus, list) or not cpus or len(set(cpus)) != len(cpus)
+            or any(isinstance(c, bool) or c not in allowed for c in cpus)):
+        raise ConfigError(f"[ris] step_cpus = {cpus!r}: give a list of distinct CPUs this process may run on "
+                          f"(of {allowed}); nothing moved")
+    return cpus
+
+
 class HostTimedSteps(TimedSteps):
-    def __init__(self, run, fit, processing_delay_s: float = 0.0) -> None:
+    def __init__(self, run, fit, processing_delay_s: float = 0.0, cpus: list[int] | None = None) -> None:
         super().__init__(run, fit)
         self.processing_ns = int(processing_delay_s * 1e9)
+        self.cpus = cpus or step_cpus({})
         self.prepared = {}
         self.sent_ns: dict[int, int] = {}  # k -> the deadline last handed over
         self.written: dict[int, object] = {}  # seq -> step, written and not yet acknowledged
-        self._proc: subprocess.Popen | None = None
+        self._procs: list[subprocess.Popen] = []
+        self._commands: list = []
+        self._replies = None
 
     def start(self) -> None:
         """Every frame encoded and the step process started, before the rotation: on a busy host
@@ -47,68 +66,87 @@ class HostTimedSteps(TimedSteps):
         for step, frame in zip(self.steps, prepared):
             step.seq = frame.seq
             self.prepared[step.index] = frame
-        self._proc, self._commands, self._replies = self._start()
+        self._start()
 
     def execute(self, deadline_s: float) -> None:
         with self.lock:
             try:
-                self._steps(self._commands, self._replies, deadline_s)
-                self._commands.write(json.dumps({"end": True}) + "\n")
-                self._commands.flush()
-                self._proc.wait(timeout=2.0)
+                self._steps(deadline_s)
+                self._send({"end": True})
+                for proc in self._procs:
+                    proc.wait(timeout=2.0)
             finally:
                 self.close()
 
     def close(self) -> None:
-        """The step process ended, on every path (the run's end calls it too)."""
-        proc = self._proc
-        if proc is None:
-            return
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        self._commands.close()
-        self._replies.close()
-        self._proc = None
+        """The step processes ended, on every path (the run's end calls it too)."""
+        for proc in self._procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        for pipe in self._commands:
+            pipe.close()
+        if self._replies is not None:
+            self._replies.close()
+        self._procs, self._commands, self._replies = [], [], None
 
-    def _start(self):
-        cmd_r, cmd_w = os.pipe()
+    def _start(self) -> None:
+        """A step process on each CPU, all writing to the port and answering on one pipe, and the
+        claim file they share (a memfd: nothing on disk)."""
         rep_r, rep_w = os.pipe()
+        claims = os.memfd_create("rishw-step-claims")
+        os.ftruncate(claims, max(1, len(self.steps)))  # a byte per step (step_process.Claims)
         fd = self.ris.port_fd()
         env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
-        proc = subprocess.Popen([sys.executable, "-m", "rishw.realtime.step_process", str(fd), str(cmd_r),
-                                 str(rep_w)], pass_fds=(fd, cmd_r, rep_w), env=env)
-        os.close(cmd_r)
-        os.close(rep_w)
-        commands, replies = os.fdopen(cmd_w, "w"), os.fdopen(rep_r, "rb", buffering=0)
-        ready = self._line(replies, READY_TIMEOUT_S)
-        if ready is None or not ready.get("ready"):
-            proc.kill()
-            raise RisError(f"the step process did not start within {READY_TIMEOUT_S:g} s")
-        if ready["missing"]:
-            log.warning("step process without " + ", ".join(ready["missing"]) + "; a busy host may delay steps "
-                        "(needs CAP_SYS_NICE / CAP_IPC_LOCK)")
-        self._buffer = b""
-        return proc, commands, replies
+        self._replies, self._buffer = os.fdopen(rep_r, "rb", buffering=0), b""
+        try:
+            for cpu in self.cpus:
+                cmd_r, cmd_w = os.pipe()
+                self._procs.append(subprocess.Popen(
+                    [sys.executable, "-m", "rishw.realtime.step_process", str(fd), str(cmd_r), str(rep_w),
+                     str(claims), str(cpu)], pass_fds=(fd, cmd_r, rep_w, claims), env=env))
+                os.close(cmd_r)
+                self._commands.append(os.fdopen(cmd_w, "w"))
+        finally:
+            os.close(rep_w)
+            os.close(claims)
+        for _ in self.cpus:
+            ready = self._line(self._replies, READY_TIMEOUT_S)
+            if ready is None or not ready.get("ready"):
+                self.close()
+                raise RisError(f"the step processes did not start within {READY_TIMEOUT_S:g} s")
+            if ready["missing"]:
+                log.warning("step process without " + ", ".join(ready["missing"]) + "; a busy host may delay "
+                            "steps (needs CAP_SYS_NICE / CAP_IPC_LOCK)", cpu=ready["cpu"])
+
+    def _send(self, msg: dict) -> None:
+        line = json.dumps(msg) + "\n"
+        for pipe in self._commands:
+            pipe.write(line)
+            pipe.flush()
 
     def _line(self, replies, timeout_s: float):
         if not select.select([replies], [], [], timeout_s)[0]:
             return None
         return json.loads(replies.readline() or b"null")
 
-    def _steps(self, commands, replies, deadline_s: float) -> None:
+    def _steps(self, deadline_s: float) -> None:
         wire_ns = {k: int(len(f.frame) * 10e9 / self.ris.baudrate) for k, f in self.prepared.items()}
         while not self.done():
             self.check_deadline(deadline_s, "not acknowledged")
             self.run.check()
+            for proc in self._procs:  # its twin would write on, but a dead one is a fault to say
+                if proc.poll() is not None:
+                    raise RisError(f"a step process ended (exit status {proc.returncode}) before the steps "
+                                   "were written")
             line = self.fit.line()
             if line is not None:
                 now = time.monotonic_ns()
-                self._hand_over(self.window(line, now), now, commands, wire_ns)
-            self._collect(replies)
+                self._hand_over(self.window(line, now), now, wire_ns)
+            self._collect()
             time.sleep(LOOP_S)
 
-    def _hand_over(self, window: list, now: int, commands, wire_ns: dict) -> None:
+    def _hand_over(self, window: list, now: int, wire_ns: dict) -> None:
         for step in window:
             if step.write_ns is not None:
                 continue
@@ -119,16 +157,15 @@ class HostTimedSteps(TimedSteps):
             if sent is not None:
                 step.reschedules += 1
             lead = wire_ns[step.index] + self.processing_ns
-            commands.write(json.dumps({"k": step.index, "deadline_ns": step.planned_ns, "lead_ns": lead,
-                                       "frame": self.prepared[step.index].frame.hex()}) + "\n")
-            commands.flush()
+            self._send({"k": step.index, "deadline_ns": step.planned_ns, "lead_ns": lead,
+                        "frame": self.prepared[step.index].frame.hex()})
             self.sent_ns[step.index] = step.scheduled_ns = step.planned_ns
 
-    def _collect(self, replies) -> None:
-        while select.select([replies], [], [], 0)[0]:
-            chunk = replies.read(65536)
+    def _collect(self) -> None:
+        while select.select([self._replies], [], [], 0)[0]:
+            chunk = self._replies.read(65536)
             if not chunk:
-                raise RisError("the step process ended before the steps were written")
+                raise RisError("the step processes ended before the steps were written")
             self._buffer += chunk
             *lines, self._buffer = self._buffer.split(b"\n")
             for raw in lines:
@@ -137,6 +174,7 @@ class HostTimedSteps(TimedSteps):
                 step.write_ns, step.write_late_ns = msg["write_ns"], msg["late_ns"]
                 step.handover_lead_ns = msg["write_ns"] - msg["late_ns"] - msg["received_ns"]
                 step.cpu_lost_ns, step.stolen_ns = msg["cpu_lost_ns"], msg["stolen_ns"]
+                step.write_cpu, step.took_over = msg["cpu"], msg["took_over"]
                 step.late = step.late or msg["late_ns"] > LATE_WRITE_NS
                 self.written[step.seq] = step
         for seq, reply in self.ris.poll_replies(self.written).items():

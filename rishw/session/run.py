@@ -30,7 +30,7 @@ from rishw.interrupts import Interrupted
 from rishw.session import analysis
 from rishw.session.angle_fit import AngleFit
 from rishw.session.device_timing import DeviceTimedSteps
-from rishw.session.host_timing import HostTimedSteps
+from rishw.session.host_timing import HostTimedSteps, step_cpus
 from rishw.session.instruments import Instruments
 from rishw.session.spec import SessionSpec
 from rishw.session.steps import StepRecord, step_records
@@ -113,6 +113,7 @@ class Run:
         if spec.timing == "device" and not info.capabilities & fp.CAP_SCHEDULE:
             raise ConfigError("session timing = \"device\": this RIS controller has no timed latch queue "
                               "(INFO capabilities); use timing = \"host\"; nothing moved")
+        self._step_cpus = step_cpus(self.chamber.get("ris", {}))
         self.steps = step_records(plan, self.inst.ris.crc_of)
         return plan
 
@@ -128,7 +129,7 @@ class Run:
         log.info("start table written and verified", crc=f"0x{inst.ris.crc_of(self.plan.start_table):04x}")
         if spec.timing == "host":  # its step process starts while the table moves to the pre-roll angle
             delay = float(self.chamber.get("ris", {}).get("processing_delay_s", 0.0))
-            self._host_steps = HostTimedSteps(self, self._fit, delay)
+            self._host_steps = HostTimedSteps(self, self._fit, delay, self._step_cpus)
             self._host_steps.start()
         self.progress(phase="to the pre-roll angle")
         self.turntable.move_to(spec.from_deg - spec.preroll_deg, self.turntable.max_speed_deg_s)

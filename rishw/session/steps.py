@@ -25,6 +25,8 @@ class StepRecord:
     handover_lead_ns: int | None = None  # how long before its write deadline the step process had it
     cpu_lost_ns: int | None = None  # the time the step process was not running, from its wake-up to the write
     stolen_ns: int | None = None  # the hypervisor's steal on its CPU from its last sleep to the write (10 ms ticks)
+    write_cpu: int | None = None  # the CPU of the step process that wrote it
+    took_over: bool | None = None  # written by the other step process: its claimer was not run in time
     latched_us: int | None = None  # LATCHED: the device's own latch instant
     latched_ns: int | None = None  # that, in host time through the clock fit
     angle_at_switch_deg: float | None = None  # from the position stream, at latched_ns

@@ -1,6 +1,7 @@
 """The measured run's timing, judged by the emulator's truth: STEPS steps at PERIOD apart while
-the turntable turns, in device timing, in host timing, and a naive `time.sleep(PERIOD)` loop (the
-baseline, in the same run, against the same truth), idle or with two CPU hogs (--load).
+the turntable turns, in device timing, in host timing (step processes on two CPUs, as a run
+has them, and on one), and a naive `time.sleep(PERIOD)` loop (the baseline, in the same run,
+against the same truth), idle or with two CPU hogs (--load).
 
 For each: the host lateness (deadline -> write; host timing and the baseline), the latch error
 (the emulator's true latch instant against the step's planned instant) and the angle error (the
@@ -8,12 +9,14 @@ emulator's true turntable angle at the true latch against theta_k), p50 / p99 / 
 values, the drift of the last step, and the level readings lost.
 
     python scripts/bench/bench_session.py [--steps 2000] [--period 0.005] [--load] [--baud 921600]
-        [--timing device|host]
+        [--timing device|host|host-1cpu]
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import os
 import subprocess
 import sys
 import tempfile
@@ -33,10 +36,16 @@ from rishw.session import SessionSpec, connect, run, sections_from_endpoints  # 
 from rishw.session.angle_fit import AngleFit  # noqa: E402
 
 
-def chamber_sections(ep: dict) -> dict:
-    """The emulated chamber's config, the turntable with its CAN link process (docs/turntable.md)."""
+MODES = {"device": "device", "host": "host", "host-1cpu": "host"}  # mode -> the session's timing
+
+
+def chamber_sections(ep: dict, mode: str = "device") -> dict:
+    """The emulated chamber's config, the turntable with its CAN link process (docs/turntable.md);
+    host-1cpu: one step process, on the CPU a run's second one takes (host_timing.step_cpus)."""
     sections = sections_from_endpoints(ep)
     sections["turntable"]["can_link"] = True
+    if mode == "host-1cpu":
+        sections["ris"]["step_cpus"] = [max(os.sched_getaffinity(0))]
     return sections
 
 
@@ -69,8 +78,12 @@ def judged(name: str, backdoor, before: int, source: str, planned_ns, theta, wri
     worst = np.argsort(-np.abs(angle_mdeg))[:3]
     print("    worst angle steps  " + ", ".join(f"#{i} {angle_mdeg[i]:+.1f} mdeg (latch {latch_us[i]:+.1f} us)"
                                             for i in worst))
-    return {"latch_p99_us": float(np.percentile(np.abs(latch_us), 99)),
-            "angle_p99_mdeg": float(np.percentile(np.abs(angle_mdeg), 99))}
+    result = {"latch_p99_us": float(np.percentile(np.abs(latch_us), 99)),
+              "angle_p99_mdeg": float(np.percentile(np.abs(angle_mdeg), 99))}
+    if write_late_us is not None:
+        result |= {"late_p99_us": float(np.percentile(np.abs(write_late_us), 99)),
+                   "late_max_us": float(np.max(np.abs(write_late_us)))}
+    return result
 
 
 def naive_baseline(inst, backdoor, plan, spec) -> dict:
@@ -112,8 +125,8 @@ def main() -> None:
     ap.add_argument("--speed", type=float, default=None, help="deg/s (default: the steps span 100 deg)")
     ap.add_argument("--load", action="store_true", help="two CPU-bound processes beside it")
     ap.add_argument("--baud", type=int, default=921600)
-    ap.add_argument("--timing", choices=("device", "host"), action="append",
-                    help="only this timing (repeatable; default both)")
+    ap.add_argument("--timing", choices=tuple(MODES), action="append",
+                    help="only this timing (repeatable; default all three)")
     args = ap.parse_args()
     logs.configure(level="warning")
     speed = args.speed or 100.0 / (args.steps * args.period)
@@ -128,16 +141,16 @@ def main() -> None:
         with emulator("--baud", str(args.baud)) as (ep, _), BackdoorClient(ep["backdoor"]) as backdoor, \
                 connect(chamber_sections(ep)) as inst, tempfile.TemporaryDirectory() as runs:
             plan = toggling_plan(cfg.surface, args.steps, args.period, speed, start)
-            sections = chamber_sections(ep)
-            for timing in args.timing or ("device", "host"):
-                spec = SessionSpec(name=f"bench-{timing}", plan="row-by-row", from_deg=start,
+            for mode in args.timing or tuple(MODES):
+                timing = MODES[mode]
+                spec = SessionSpec(name=f"bench-{mode}", plan="row-by-row", from_deg=start,
                                    to_deg=plan.move.to_deg, speed_deg_s=speed, timing=timing)
                 before = backdoor.call("latches")["count"]
-                result = run(spec, cfg, inst, Path(runs), sections, plan=plan)
+                result = run(spec, cfg, inst, Path(runs), chamber_sections(ep, mode), plan=plan)
                 steps = result.summary["steps_detail"]
                 late = [s["lateness_us"] for s in steps if s.get("lateness_us") is not None] if timing == "host" else None
                 lost = [s["cpu_lost_us"] for s in steps if s.get("cpu_lost_us") is not None] if timing == "host" else None
-                results[timing] = judged(f"{timing} timing", backdoor, before,
+                results[mode] = judged(f"{mode} timing", backdoor, before,
                                          "schedule" if timing == "device" else "write_rows",
                                          [s["scheduled_ns"] for s in steps], [s["angle_deg"] for s in steps], late,
                                          [s["seq"] for s in steps], lost)
@@ -145,7 +158,10 @@ def main() -> None:
                     worst = sorted(steps, key=lambda s: -s["lateness_us"])[:3]
                     print("    latest writes      " + ", ".join(
                         f"#{s['index']} {s['lateness_us']:.0f} us (handed over {s['handover_lead_us'] / 1e3:.0f} ms "
-                        f"ahead, CPU lost {s['cpu_lost_us']:.0f}, stolen {s['stolen_us']:.0f})" for s in worst))
+                        f"ahead, CPU {s['write_cpu']} lost {s['cpu_lost_us']:.0f}, stolen {s['stolen_us']:.0f})"
+                        for s in worst))
+                    cpus = collections.Counter(s["write_cpu"] for s in steps)
+                    print("    written by         " + ", ".join(f"CPU {c}: {n}" for c, n in sorted(cpus.items())))
                 print(f"    late steps {result.summary['late_steps']}, rebooked or resent "
                       f"{sum(s.get('reschedules', 0) for s in steps)}; level readings lost "
                       f"{result.summary['lost_samples']} of {result.summary['samples']}; ended {result.summary['ended']}")
@@ -154,10 +170,14 @@ def main() -> None:
         for hog in hogs:
             hog.kill()
     base = results["naive"]
-    for timing in args.timing or ("device", "host"):
-        r = results[timing]
-        print(f"  {timing} timing vs the naive loop: latch error p99 {base['latch_p99_us'] / r['latch_p99_us']:.0f}x "
+    for mode in args.timing or tuple(MODES):
+        r = results[mode]
+        print(f"  {mode} timing vs the naive loop: latch error p99 {base['latch_p99_us'] / r['latch_p99_us']:.0f}x "
               f"smaller, angle error p99 {base['angle_p99_mdeg'] / r['angle_p99_mdeg']:.0f}x smaller")
+    if "host" in results and "host-1cpu" in results:
+        one, two = results["host-1cpu"], results["host"]
+        print(f"  host timing on two CPUs vs one: lateness p99 {one['late_p99_us'] / two['late_p99_us']:.2f}x, "
+              f"max {one['late_max_us'] / two['late_max_us']:.2f}x smaller")
 
 
 if __name__ == "__main__":

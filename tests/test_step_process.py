@@ -1,0 +1,121 @@
+"""The step processes of host timing, on their own: two of them, one port (a pipe here, read
+back), each step written once. The port's bytes are the truth: what was written, and in what
+order."""
+
+from __future__ import annotations
+
+import json
+import mmap
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from rishw.errors import ConfigError
+from rishw.realtime import step_process
+from rishw.session.host_timing import step_cpus
+
+STEPS = 40
+PERIOD_NS = 3_000_000
+
+
+def frame(k: int) -> bytes:
+    return b"step%04d" % k
+
+
+class StepProcesses:
+    """Step processes writing to one pipe, as host timing starts them on the RIS port."""
+
+    def __init__(self, cpus: list[int], taken: dict[int, int] | None = None) -> None:
+        self.port_r, port_w = os.pipe()
+        rep_r, rep_w = os.pipe()
+        claims = os.memfd_create("test-claims")
+        os.ftruncate(claims, STEPS)
+        with mmap.mmap(claims, 0) as state:
+            for k, value in (taken or {}).items():
+                state[k] = value
+        self.procs, self.commands = [], []
+        for cpu in cpus:
+            cmd_r, cmd_w = os.pipe()
+            self.procs.append(subprocess.Popen(
+                [sys.executable, "-m", "rishw.realtime.step_process", str(port_w), str(cmd_r), str(rep_w),
+                 str(claims), str(cpu)], pass_fds=(port_w, cmd_r, rep_w, claims)))
+            os.close(cmd_r)
+            self.commands.append(cmd_w)
+        for fd in (port_w, rep_w, claims):
+            os.close(fd)
+        self.replies = os.fdopen(rep_r, "rb", buffering=0)  # unbuffered: select sees every line
+        for _ in cpus:
+            assert select.select([self.replies], [], [], 10.0)[0], "a step process did not start"
+            assert json.loads(self.replies.readline())["ready"]
+
+    def send_steps(self) -> None:
+        t0 = time.monotonic_ns() + 100_000_000
+        lines = b"".join(json.dumps({"k": k, "deadline_ns": t0 + k * PERIOD_NS, "frame": frame(k).hex()}).encode()
+                         + b"\n" for k in range(STEPS)) + b'{"end": true}\n'
+        for fd in self.commands:
+            os.write(fd, lines)
+
+    def finish(self) -> tuple[bytes, list[dict]]:
+        """What reached the port, and the replies, once every process has ended."""
+        for proc in self.procs:
+            proc.wait(timeout=20)
+        for fd in self.commands:
+            os.close(fd)
+        written = b""
+        while chunk := os.read(self.port_r, 65536):
+            written += chunk
+        os.close(self.port_r)
+        replies = [json.loads(line) for line in self.replies.read().splitlines()]
+        self.replies.close()
+        return written, replies
+
+
+def cpus(n: int) -> list[int]:
+    allowed = sorted(os.sched_getaffinity(0))
+    return (allowed * n)[-n:]  # on a one-CPU host both on it: the claims still decide
+
+
+def test_two_step_processes_write_each_step_once_and_in_order():
+    procs = StepProcesses(cpus(2))
+    procs.send_steps()
+    written, replies = procs.finish()
+    assert written == b"".join(frame(k) for k in range(STEPS))
+    assert sorted(r["k"] for r in replies) == list(range(STEPS)), "one reply per step, from its writer"
+
+
+def test_a_step_its_twin_claimed_and_never_wrote_is_taken_over():
+    """Step 7 claimed (as by a twin that woke and was then not run): the other writes it, once,
+    when the claimer should long have written it, and says so."""
+    procs = StepProcesses(cpus(1), taken={7: step_process.CLAIMED})
+    procs.send_steps()
+    written, replies = procs.finish()
+    assert written == b"".join(frame(k) for k in range(STEPS))
+    by_k = {r["k"]: r for r in replies}
+    assert by_k[7]["took_over"] and by_k[7]["late_ns"] >= step_process.TAKEOVER_NS
+    assert not any(r["took_over"] for k, r in by_k.items() if k != 7)
+
+
+def test_a_twin_stopped_mid_run_and_resumed_writes_nothing_twice():
+    procs = StepProcesses(cpus(2))
+    procs.send_steps()
+    time.sleep(0.1 + STEPS * PERIOD_NS / 2e9)  # halfway: it may be spinning for a step it claimed
+    procs.procs[0].send_signal(signal.SIGSTOP)
+    time.sleep(0.02)  # a few steps: the twin writes them, and the stopped one's claimed step
+    procs.procs[0].send_signal(signal.SIGCONT)
+    written, replies = procs.finish()
+    assert written == b"".join(frame(k) for k in range(STEPS))
+    assert sorted(r["k"] for r in replies) == list(range(STEPS))
+
+
+def test_step_cpus_by_default_and_as_given_and_refused():
+    allowed = sorted(os.sched_getaffinity(0))
+    assert step_cpus({}) == allowed[-2:]
+    assert step_cpus({"step_cpus": [allowed[0]]}) == [allowed[0]]
+    for bad in ([], [allowed[0], allowed[0]], [max(allowed) + 1], "0", [True], [0.5]):
+        with pytest.raises(ConfigError, match=r"^\[ris\] step_cpus = .*CPUs this process may run on"):
+            step_cpus({"step_cpus": bad})
