@@ -56,7 +56,7 @@ class HostTimedSteps(TimedSteps):
         self._replies = None
 
     def start(self) -> None:
-        """Every frame encoded and the step process started, before the rotation: on a busy host
+        """Every frame encoded and the step processes started, before the rotation: on a busy host
         each takes hundreds of ms (encoding 2000 steps: 0.40 s measured beside two CPU hogs; in
         the run, the first 67 steps were late), and at 10 deg/s the pre-roll is half a second."""
         with self.lock:

@@ -161,7 +161,8 @@ def main() -> None:
                         f"ahead, CPU {s['write_cpu']} lost {s['cpu_lost_us']:.0f}, stolen {s['stolen_us']:.0f})"
                         for s in worst))
                     cpus = collections.Counter(s["write_cpu"] for s in steps)
-                    print("    written by         " + ", ".join(f"CPU {c}: {n}" for c, n in sorted(cpus.items())))
+                    print("    written by         " + ", ".join(f"CPU {c}: {n}" for c, n in sorted(cpus.items()))
+                          + f"; taken over from the other {sum(1 for s in steps if s['took_over'])}")
                 print(f"    late steps {result.summary['late_steps']}, rebooked or resent "
                       f"{sum(s.get('reschedules', 0) for s in steps)}; level readings lost "
                       f"{result.summary['lost_samples']} of {result.summary['samples']}; ended {result.summary['ended']}")
