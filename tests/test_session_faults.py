@@ -4,6 +4,7 @@ separately, driven through the chamber config it wrote, exactly as a real chambe
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -130,3 +131,33 @@ def test_lost_can_frames_mid_run_end_cleanly(chamber):
     assert "Traceback" not in err
     assert not backdoor.call("turntable")["moving"]
     assert _the_run(runs)["finished"]
+
+
+def _children(pid: int, needle: str) -> list[int]:
+    """The processes `pid` started whose command line has `needle` (from /proc: no pgrep needed)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            cmdline = (stat.parent / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except (OSError, IndexError, ValueError):
+            continue  # ended meanwhile
+        if ppid == pid and needle in cmdline:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def test_a_step_process_killed_mid_run_ends_it_with_the_table_stopped(chamber):
+    config, session, backdoor, runs = chamber
+    session.write_text(SESSION + 'timing = "host"\n')
+    proc = _start(config, session, runs)
+    _wait_turning(backdoor, proc)
+    step_processes = _children(proc.pid, "rishw.realtime.step_process")
+    assert step_processes, "host timing runs its step processes from before the rotation"
+    os.kill(step_processes[0], signal.SIGKILL)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2 and "step process on CPU" in err, err
+    assert "Traceback" not in err
+    assert not backdoor.call("turntable")["moving"]
+    ended = _the_run(runs)["summary"]["ended"]
+    assert ended.startswith("fault: the step process on CPU") and "ended" in ended, ended

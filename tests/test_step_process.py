@@ -30,14 +30,15 @@ def frame(k: int) -> bytes:
 class StepProcesses:
     """Step processes writing to one pipe, as host timing starts them on the RIS port."""
 
-    def __init__(self, cpus: list[int], taken: dict[int, int] | None = None) -> None:
+    def __init__(self, cpus: list[int], claimed: tuple[int, ...] = ()) -> None:
+        """`claimed`: steps claimed as by a twin that then never ran."""
         self.port_r, port_w = os.pipe()
         rep_r, rep_w = os.pipe()
-        claims = os.memfd_create("test-claims")
-        os.ftruncate(claims, STEPS)
+        claims = os.memfd_create("test-shared")
+        os.ftruncate(claims, 8 + STEPS)  # step_process.Shared: next, then a claim byte per step
         with mmap.mmap(claims, 0) as state:
-            for k, value in (taken or {}).items():
-                state[k] = value
+            for k in claimed:
+                state[8 + k] = 1
         self.procs, self.commands = [], []
         for cpu in cpus:
             cmd_r, cmd_w = os.pipe()
@@ -53,9 +54,9 @@ class StepProcesses:
             assert select.select([self.replies], [], [], 10.0)[0], "a step process did not start"
             assert json.loads(self.replies.readline())["ready"]
 
-    def send_steps(self) -> None:
+    def send_steps(self, period_ns: int = PERIOD_NS) -> None:
         t0 = time.monotonic_ns() + 100_000_000
-        lines = b"".join(json.dumps({"k": k, "deadline_ns": t0 + k * PERIOD_NS, "frame": frame(k).hex()}).encode()
+        lines = b"".join(json.dumps({"k": k, "deadline_ns": t0 + k * period_ns, "frame": frame(k).hex()}).encode()
                          + b"\n" for k in range(STEPS)) + b'{"end": true}\n'
         for fd in self.commands:
             os.write(fd, lines)
@@ -89,15 +90,32 @@ def test_two_step_processes_write_each_step_once_and_in_order():
 
 
 def test_a_step_its_twin_claimed_and_never_wrote_is_taken_over():
-    """Step 7 claimed (as by a twin that woke and was then not run): the other writes it, once,
+    """Step 7 claimed as by a twin that woke and was then not run: the other writes it, once,
     when the claimer should long have written it, and says so."""
-    procs = StepProcesses(cpus(1), taken={7: step_process.CLAIMED})
+    procs = StepProcesses(cpus(1), claimed=(7,))
     procs.send_steps()
     written, replies = procs.finish()
     assert written == b"".join(frame(k) for k in range(STEPS))
     by_k = {r["k"]: r for r in replies}
     assert by_k[7]["took_over"] and by_k[7]["late_ns"] >= step_process.TAKEOVER_NS
     assert not any(r["took_over"] for k, r in by_k.items() if k != 7)
+
+
+def test_two_watching_one_unwritten_step_write_it_once():
+    procs = StepProcesses(cpus(2), claimed=(7,))
+    procs.send_steps()
+    written, replies = procs.finish()
+    assert written == b"".join(frame(k) for k in range(STEPS))
+    assert [r["took_over"] for r in replies if r["k"] == 7] == [True]
+
+
+def test_an_unwritten_earlier_step_is_written_before_the_next():
+    """1 ms apart, step 8's claimer wakes before step 7's takeover is due: it writes 7 first."""
+    procs = StepProcesses(cpus(1), claimed=(7,))
+    procs.send_steps(period_ns=1_000_000)
+    written, replies = procs.finish()
+    assert written == b"".join(frame(k) for k in range(STEPS))
+    assert {r["k"] for r in replies if r["took_over"]} == {7}
 
 
 def test_a_twin_stopped_mid_run_and_resumed_writes_nothing_twice():

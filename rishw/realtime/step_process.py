@@ -3,15 +3,17 @@
 A process of its own (a thread of the session's would wait for the GIL), SCHED_FIFO, pinned to
 its CPU and with its memory locked where permitted (a warning where not). The session runs one
 on each of two CPUs (docs/session.md: in a VM the hypervisor now and then takes a CPU for
-milliseconds, seldom both at once); both get every step. The first awake for a step claims it
-(`Claims`: a byte per step in a file they share) and writes it; the other watches, and writes it
-itself if it is not written TAKEOVER_NS after its instant (its claimer woke and then was not
-run). Each receives the steps ahead over a pipe as JSON lines `{"k", "deadline_ns", "frame"}` (a
-step sent again replaces its deadline; `{"end": true}` ends it), sleeps to each deadline less
-SPIN_S, spins the rest (bounded: never more than SPIN_S under SCHED_FIFO), and writes the frame
-with one os.write, `lead_ns` early (the frame's wire time and the device's processing, so the
-latch, not the write, lands on the deadline). It answers `{"k", "write_ns", "late_ns",
-"received_ns", "cpu_lost_ns", "stolen_ns", "cpu", "took_over"}` for each write, in one write to
+milliseconds, seldom both at once); both get every step. The first awake for a step claims it,
+spins to its instant and writes it; the other wakes TAKEOVER_NS after the instant and writes it
+if it is still unwritten (its claimer woke and then was not run). Every write happens under one
+lock and moves the shared `next` on (`Shared`), so each step is written once and in order, by
+whichever process: one that finds earlier steps unwritten writes them first. Each receives the
+steps ahead over a pipe as JSON lines `{"k", "deadline_ns", "frame"}` (a step sent again
+replaces its deadline; `{"end": true}` ends it), sleeps to each deadline less SPIN_S, spins the
+rest (bounded: never more than SPIN_S under SCHED_FIFO), and writes the frame with one
+os.write, `lead_ns` early (the frame's wire time and the device's processing, so the latch, not
+the write, lands on the deadline). Its writer answers `{"k", "write_ns", "late_ns",
+"received_ns", "cpu_lost_ns", "stolen_ns", "cpu", "took_over"}` for each step, in one write to
 the shared reply pipe (a line is under PIPE_BUF: the two never interleave). A late write says
 why: `received_ns` is when its last command arrived (the session handed it over late);
 `cpu_lost_ns` the time between the wake-up and the write that this process, spinning, did not
@@ -22,11 +24,12 @@ process can prevent). A step already late is still written, at once, and its lat
 Deadlines are absolute CLOCK_MONOTONIC instants from the session's one origin: nothing
 accumulates.
 
-    python -m rishw.realtime.step_process PORT_FD COMMAND_FD REPLY_FD CLAIMS_FD CPU
+    python -m rishw.realtime.step_process PORT_FD COMMAND_FD REPLY_FD SHARED_FD CPU
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import fcntl
 import json
@@ -35,9 +38,11 @@ import os
 import select
 import sys
 import time
+from dataclasses import dataclass
 
 SPIN_S = 0.001
-TAKEOVER_NS = 100_000  # the twin's claimed step not written this long after its instant: taken over
+LOCK_AHEAD_NS = 50_000  # the claimer takes the lock this long before its write
+TAKEOVER_NS = 100_000  # a step still unwritten this long after its instant: the twin writes it
 
 
 def _realtime(cpu: int) -> list[str]:
@@ -82,63 +87,111 @@ class StealClock:
         return int(fields[8]) * self.tick_ns if start >= 0 and len(fields) > 8 else 0
 
 
-FREE, CLAIMED, WRITTEN = 0, 1, 2
+@dataclass
+class Step:
+    at_ns: int  # the write instant: the deadline less the lead
+    frame: bytes
+    received_ns: int
+    mine: bool | None = None  # claimed by this process at its wake-up for it (None: not yet asked)
 
 
-class Claims:
-    """Which steps are taken: a byte per step in the file the step processes share. Claiming
-    and taking over are decided under a POSIX lock on it (released when a process ends, so a
-    dead twin never holds it; held for two memory accesses, so a wait for it is microseconds)."""
+class Shared:
+    """What the step processes share, in a memfd, read and changed only under a POSIX lock on it
+    (released when a process ends, so a dead twin never holds it): the next step to write, and a
+    claim byte per step. Every write happens under the lock and moves `next` on, so each step is
+    written once and in order whoever writes it; a claim only says who wakes to spin for it."""
 
     def __init__(self, fd: int) -> None:
         self.fd = fd
-        self.state = mmap.mmap(fd, 0)
+        self.mem = mmap.mmap(fd, 0)
 
-    def _move(self, k: int, old: int, new: int) -> bool:
+    @contextlib.contextmanager
+    def locked(self):
         fcntl.lockf(self.fd, fcntl.LOCK_EX)
         try:
-            if self.state[k] != old:
-                return False
-            self.state[k] = new
-            return True
+            yield
         finally:
             fcntl.lockf(self.fd, fcntl.LOCK_UN)
 
-    def claim(self, k: int) -> bool:
-        """Step k is this process's to write, claimed at its wake-up (not already the twin's)."""
-        return self._move(k, FREE, CLAIMED)
+    @property
+    def next(self) -> int:  # under the lock
+        return int.from_bytes(self.mem[:8], "little")
 
-    def take_over(self, k: int) -> bool:
-        """The twin claimed step k and has not written it TAKEOVER_S after its instant: ours."""
-        return self._move(k, CLAIMED, WRITTEN)
+    @next.setter
+    def next(self, k: int) -> None:
+        self.mem[:8] = k.to_bytes(8, "little")
 
-    def still_ours(self, k: int) -> bool:
-        """After the spin, without the lock (a system call there costs microseconds of lateness):
-        a twin taking over at the same instant writes the same frame, and the controller answers
-        the second from its retransmission memory and does not execute it (PROTOCOL.md)."""
-        if self.state[k] != CLAIMED:
-            return False
-        self.state[k] = WRITTEN
-        return True
+    def claim(self, k: int) -> tuple[bool, int]:
+        """Whether step k is this process's to spin for, and the next step to write."""
+        with self.locked():
+            mine = not self.mem[8 + k]
+            self.mem[8 + k] = 1
+            return mine, self.next
 
 
-def run(port_fd: int, command_fd: int, reply_fd: int, claims_fd: int, cpu: int) -> None:
+class StepWriter:
+    def __init__(self, port_fd: int, shared: Shared, reply, cpu: int) -> None:
+        self.port_fd, self.shared, self.reply, self.cpu = port_fd, shared, reply, cpu
+        self.steal = StealClock()  # after the pinning: the CPU it reads is this process's
+        self.pending: dict[int, Step] = {}
+
+    def due_ns(self, k: int) -> int:
+        """When to wake for step k: SPIN_S before it if this process spins for it (or may), else
+        TAKEOVER_NS after it, to write it if its claimer has not."""
+        step = self.pending[k]
+        return step.at_ns - int(SPIN_S * 1e9) if step.mine is not False else step.at_ns + TAKEOVER_NS
+
+    def act(self, k: int, slept_steal_ns: int) -> None:
+        """Woken for step k: claim it and spin, or write it if it is still unwritten."""
+        woke_ns, woke_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
+        step = self.pending[k]
+        if step.mine is None:
+            step.mine, next_k = self.shared.claim(k)
+            if next_k > k or not step.mine:
+                self._forget(next_k)  # written already, or the twin's: watch it
+                return
+            while time.monotonic_ns() < step.at_ns - LOCK_AHEAD_NS:  # at most SPIN_S
+                pass
+        replies = []
+        with self.shared.locked():  # taken LOCK_AHEAD_NS early: its cost stays off the write
+            for j in range(self.shared.next, k + 1):  # the overdue ones the twin has not written first
+                earlier = self.pending.get(j)
+                if earlier is None:  # never, by the session's window: the order cannot be kept
+                    self.reply({"error": f"step {j} was never handed over, step {k} is due"})
+                    raise SystemExit(2)
+                while time.monotonic_ns() < earlier.at_ns:
+                    pass
+                write_ns = time.monotonic_ns()
+                _write(self.port_fd, earlier.frame)
+                self.shared.next = j + 1
+                replies.append((j, earlier, write_ns, time.thread_time_ns()))  # CPU time after the write: off it
+            next_k = self.shared.next
+        for j, done, write_ns, cpu_ns in replies:
+            self.reply({"k": j, "write_ns": write_ns, "late_ns": write_ns - done.at_ns, "received_ns": done.received_ns,
+                        "cpu_lost_ns": max(0, (write_ns - woke_ns) - (cpu_ns - woke_cpu_ns)),
+                        "stolen_ns": self.steal.now_ns() - slept_steal_ns, "cpu": self.cpu,
+                        "took_over": not done.mine})
+        self._forget(next_k)
+
+    def _forget(self, next_k: int) -> None:
+        for j in [j for j in self.pending if j < next_k]:
+            del self.pending[j]
+
+
+def run(port_fd: int, command_fd: int, reply_fd: int, shared_fd: int, cpu: int) -> None:
     def reply(msg: dict) -> None:
         os.write(reply_fd, (json.dumps(msg) + "\n").encode())
 
     reply({"ready": True, "missing": _realtime(cpu), "cpu": cpu})
-    steal = StealClock()  # after the pinning: the CPU it reads is this process's
-    claims = Claims(claims_fd)
-    pending: dict[int, list] = {}  # k -> [write_at_ns, frame, received_ns, watching (the twin's claim)]
+    writer = StepWriter(port_fd, Shared(shared_fd), reply, cpu)
+    pending = writer.pending
     buffer = b""
     ended = False
     while not (ended and not pending):
-        soonest = min(pending.items(), key=lambda kv: _due(kv[1])) if pending else None
-        slept_steal_ns = steal.now_ns() if soonest is not None else 0
-        wait_s = 0.1 if soonest is None else max(0.0, (_due(soonest[1]) - time.monotonic_ns()) / 1e9
-                                                      - (0 if soonest[1][3] else SPIN_S))
-        readable, _, _ = select.select([command_fd], [], [], wait_s)
-        if readable:
+        soonest = min(pending, key=writer.due_ns) if pending else None
+        slept_steal_ns = writer.steal.now_ns() if soonest is not None else 0
+        wait_s = 0.1 if soonest is None else max(0.0, (writer.due_ns(soonest) - time.monotonic_ns()) / 1e9)
+        if select.select([command_fd], [], [], wait_s)[0]:
             chunk = os.read(command_fd, 65536)
             if not chunk:
                 return  # the session is gone: write nothing more
@@ -149,39 +202,12 @@ def run(port_fd: int, command_fd: int, reply_fd: int, claims_fd: int, cpu: int) 
                 msg = json.loads(line)
                 if msg.get("end"):
                     ended = True
-                else:
-                    pending[msg["k"]] = [msg["deadline_ns"] - msg.get("lead_ns", 0), bytes.fromhex(msg["frame"]),
-                                         received_ns, False]
-            continue  # the soonest may have changed
-        if soonest is None:
-            continue
-        k, (at_ns, frame, received_ns, watching) = soonest
-        woke_ns, woke_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
-        if watching:
-            del pending[k]
-            if not claims.take_over(k):
-                continue  # written by the twin
-        elif not claims.claim(k):  # at the wake-up: its few us (more after a spin) stay off the write
-            pending[k][3] = True  # the twin's: watch that it writes it
-            continue
-        else:
-            del pending[k]
-            while time.monotonic_ns() < at_ns:  # at most SPIN_S: the sleep above ended SPIN_S before
-                pass
-            if not claims.still_ours(k):
-                continue  # taken over by the twin while this process was not running
-        write_ns = time.monotonic_ns()
-        cpu_lost_ns = max(0, (write_ns - woke_ns) - (time.thread_time_ns() - woke_cpu_ns))
-        _write(port_fd, frame)
-        reply({"k": k, "write_ns": write_ns, "late_ns": write_ns - at_ns, "received_ns": received_ns,
-               "cpu_lost_ns": cpu_lost_ns, "stolen_ns": steal.now_ns() - slept_steal_ns, "cpu": cpu,
-               "took_over": watching})
-
-
-def _due(step: list) -> int:
-    """When to act on a pending step: at its write instant, or, watching the twin's claim, when
-    the twin should have written it."""
-    return step[0] + (TAKEOVER_NS if step[3] else 0)
+                else:  # a step sent again (a new instant) keeps what this process knows of its claim
+                    old = pending.get(msg["k"])
+                    pending[msg["k"]] = Step(msg["deadline_ns"] - msg.get("lead_ns", 0), bytes.fromhex(msg["frame"]),
+                                             received_ns, old.mine if old else None)
+        elif soonest is not None:
+            writer.act(soonest, slept_steal_ns)
 
 
 def _write(port_fd: int, frame: bytes) -> None:

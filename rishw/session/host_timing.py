@@ -10,6 +10,7 @@ lock (the clock keeper pauses; its fit carries the ~2 s of a run) and only reads
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import select
@@ -52,7 +53,7 @@ class HostTimedSteps(TimedSteps):
         self.sent_ns: dict[int, int] = {}  # k -> the deadline last handed over
         self.written: dict[int, object] = {}  # seq -> step, written and not yet acknowledged
         self._procs: list[subprocess.Popen] = []
-        self._commands: list = []
+        self._commands: list[int] = []  # each step process's command pipe
         self._replies = None
 
     def start(self) -> None:
@@ -73,8 +74,11 @@ class HostTimedSteps(TimedSteps):
             try:
                 self._steps(deadline_s)
                 self._send({"end": True})
-                for proc in self._procs:
-                    proc.wait(timeout=2.0)
+                for cpu, proc in zip(self.cpus, self._procs):
+                    try:
+                        proc.wait(timeout=2.0)
+                    except subprocess.TimeoutExpired:
+                        raise RisError(f"the step process on CPU {cpu} did not end after the steps") from None
             finally:
                 self.close()
 
@@ -84,61 +88,75 @@ class HostTimedSteps(TimedSteps):
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
-        for pipe in self._commands:
-            pipe.close()
+        for fd in self._commands:
+            with contextlib.suppress(OSError):
+                os.close(fd)
         if self._replies is not None:
             self._replies.close()
         self._procs, self._commands, self._replies = [], [], None
 
     def _start(self) -> None:
         """A step process on each CPU, all writing to the port and answering on one pipe, and the
-        claim file they share (a memfd: nothing on disk)."""
+        state they share (step_process.Shared: 8 bytes and a byte per step, in a memfd)."""
         rep_r, rep_w = os.pipe()
-        claims = os.memfd_create("rishw-step-claims")
-        os.ftruncate(claims, max(1, len(self.steps)))  # a byte per step (step_process.Claims)
+        self._replies, self._buffer = os.fdopen(rep_r, "rb", buffering=0), b""
         fd = self.ris.port_fd()
         env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
-        self._replies, self._buffer = os.fdopen(rep_r, "rb", buffering=0), b""
+        shared = -1
         try:
+            shared = os.memfd_create("rishw-steps")
+            os.ftruncate(shared, 8 + len(self.steps))
             for cpu in self.cpus:
                 cmd_r, cmd_w = os.pipe()
-                self._procs.append(subprocess.Popen(
-                    [sys.executable, "-m", "rishw.realtime.step_process", str(fd), str(cmd_r), str(rep_w),
-                     str(claims), str(cpu)], pass_fds=(fd, cmd_r, rep_w, claims), env=env))
-                os.close(cmd_r)
-                self._commands.append(os.fdopen(cmd_w, "w"))
+                self._commands.append(cmd_w)
+                os.set_blocking(cmd_w, False)  # a step process that stops reading is a fault, not a hang
+                try:
+                    self._procs.append(subprocess.Popen(
+                        [sys.executable, "-m", "rishw.realtime.step_process", str(fd), str(cmd_r), str(rep_w),
+                         str(shared), str(cpu)], pass_fds=(fd, cmd_r, rep_w, shared), env=env))
+                finally:
+                    os.close(cmd_r)
         finally:
             os.close(rep_w)
-            os.close(claims)
+            if shared >= 0:
+                os.close(shared)
         for _ in self.cpus:
-            ready = self._line(self._replies, READY_TIMEOUT_S)
+            ready = self._line(READY_TIMEOUT_S)
             if ready is None or not ready.get("ready"):
+                ended = [f"CPU {c}: exit status {p.returncode}" for c, p in zip(self.cpus, self._procs)
+                         if p.poll() is not None]
                 self.close()
-                raise RisError(f"the step processes did not start within {READY_TIMEOUT_S:g} s")
+                raise RisError(f"the step processes did not start within {READY_TIMEOUT_S:g} s"
+                               + (f" ({', '.join(ended)})" if ended else ""))
             if ready["missing"]:
                 log.warning("step process without " + ", ".join(ready["missing"]) + "; a busy host may delay "
                             "steps (needs CAP_SYS_NICE / CAP_IPC_LOCK)", cpu=ready["cpu"])
 
     def _send(self, msg: dict) -> None:
-        line = json.dumps(msg) + "\n"
-        for pipe in self._commands:
-            pipe.write(line)
-            pipe.flush()
+        line = (json.dumps(msg) + "\n").encode()  # under PIPE_BUF: written whole or not at all
+        for cpu, fd in zip(self.cpus, self._commands):
+            try:
+                os.write(fd, line)
+            except BlockingIOError:
+                raise RisError(f"the step process on CPU {cpu} is not reading its steps") from None
+            except BrokenPipeError:
+                raise RisError(f"the step process on CPU {cpu} ended before the steps were written") from None
 
-    def _line(self, replies, timeout_s: float):
-        if not select.select([replies], [], [], timeout_s)[0]:
+    def _line(self, timeout_s: float):
+        if not select.select([self._replies], [], [], timeout_s)[0]:
             return None
-        return json.loads(replies.readline() or b"null")
+        return json.loads(self._replies.readline() or b"null")
 
     def _steps(self, deadline_s: float) -> None:
         wire_ns = {k: int(len(f.frame) * 10e9 / self.ris.baudrate) for k, f in self.prepared.items()}
         while not self.done():
             self.check_deadline(deadline_s, "not acknowledged")
             self.run.check()
-            for proc in self._procs:  # its twin would write on, but a dead one is a fault to say
+            for cpu, proc in zip(self.cpus, self._procs):  # its twin would write on, but it is a fault
                 if proc.poll() is not None:
-                    raise RisError(f"a step process ended (exit status {proc.returncode}) before the steps "
-                                   "were written")
+                    self._collect()  # what it said before it ended, if anything
+                    raise RisError(f"the step process on CPU {cpu} ended (exit status {proc.returncode}) before "
+                                   "the steps were written")
             line = self.fit.line()
             if line is not None:
                 now = time.monotonic_ns()
@@ -170,7 +188,11 @@ class HostTimedSteps(TimedSteps):
             *lines, self._buffer = self._buffer.split(b"\n")
             for raw in lines:
                 msg = json.loads(raw)
+                if "error" in msg:
+                    raise RisError(f"a step process stopped: {msg['error']}")
                 step = self.steps[msg["k"]]
+                if step.write_ns is not None:  # the shared `next` rules it out: a bug, said loudly
+                    raise RisError(f"step {step.index} was written twice")
                 step.write_ns, step.write_late_ns = msg["write_ns"], msg["late_ns"]
                 step.handover_lead_ns = msg["write_ns"] - msg["late_ns"] - msg["received_ns"]
                 step.cpu_lost_ns, step.stolen_ns = msg["cpu_lost_ns"], msg["stolen_ns"]
