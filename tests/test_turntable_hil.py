@@ -5,6 +5,7 @@ ASCII positioner on a pty."""
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import textwrap
@@ -106,6 +107,8 @@ def test_cia402_operation_enabled_and_move(chamber):
 def test_cia402_over_tcp_and_soft_limits(chamber):
     endpoints, backdoor = chamber
     with can_turntable(endpoints, "channel_tcp", min_deg=-20, max_deg=20) as tt:
+        with socket.socket(fileno=os.dup(tt.network.bus.serialPortOrig.fileno())) as sock:
+            assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY), "SYNC, heartbeat, SDO: each sent at once"
         with pytest.raises(TurntableLimitError, match="outside the soft limits -20 .. 20"):
             tt.move_to(30)
         with pytest.raises(TurntableLimitError, match="at most 20 deg/s"):

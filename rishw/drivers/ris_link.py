@@ -11,9 +11,6 @@ come unasked, are kept in `events`.
 from __future__ import annotations
 
 import dataclasses
-import os
-import socket
-import stat
 import time
 from collections import deque
 
@@ -22,6 +19,7 @@ import serial
 import structlog
 
 import firmware_protocol as fp
+from rishw.drivers.bridge import send_at_once
 from rishw.errors import RishwError
 
 log = structlog.get_logger("rishw.drivers.ris")
@@ -53,20 +51,6 @@ class RisStateError(RisError):
     def __init__(self, message: str, actual: np.ndarray | None = None) -> None:
         super().__init__(message)
         self.actual = actual
-
-
-def _send_at_once(port) -> None:
-    """Over a serial-to-Ethernet bridge (socket://), TCP_NODELAY: by Nagle's algorithm a frame
-    written while the bridge delays its ACK of the previous one waits for that ACK (measured:
-    1.8 % of host-timed 5 ms steps latched 0.3-6.7 ms late while written on time)."""
-    try:
-        fd = port.fileno()
-    except (AttributeError, OSError, serial.SerialException):
-        return  # a port without a descriptor: nothing to set
-    if stat.S_ISSOCK(os.fstat(fd).st_mode):
-        with socket.socket(fileno=os.dup(fd)) as sock:
-            if sock.type == socket.SOCK_STREAM and sock.family in (socket.AF_INET, socket.AF_INET6):
-                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
 
 class RisLink:
@@ -101,7 +85,7 @@ class RisLink:
         except (serial.SerialException, OSError, ValueError) as exc:
             raise RisConnectionError(f"RIS controller at {self.url}: cannot open the port ({exc}); check the cable, "
                                      f"the adapter and that no other program holds the port") from None
-        _send_at_once(self.port)
+        send_at_once(self.port)
         self._decoder.reset()
         self._inbox.clear()
         try:

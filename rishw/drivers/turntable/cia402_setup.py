@@ -18,6 +18,7 @@ import can
 import canopen
 
 from rishw import cia402 as p
+from rishw.drivers.bridge import send_at_once
 from rishw.drivers.turntable.base import TurntableError, TurntableFault
 from rishw.drivers.turntable.cia402_supervision import HOST_NODE_ID, RxErrors
 from rishw.realtime.can_link import LinkBus
@@ -39,6 +40,8 @@ class SetUp:
                 self.cyclic_priority = self._link.priority
             self.network.connect(interface=self.interface, channel=self.channel, bitrate=self.bitrate,
                                  **self.bus_kwargs)
+            if not self.can_link:  # (the link process sets its own)
+                send_at_once(self.network.bus)  # an slcan adapter behind a TCP bridge
         except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
             self.network = None
             raise TurntableError(f"{self.name}: cannot open the CAN adapter ({exc}); check the adapter, "
