@@ -382,12 +382,15 @@ def test_config_values_of_the_wrong_type_are_one_line(chamber, capsys, tmp_path)
     for body, words in (("[turntable]\nchannel = 5\n", "must be a string"),
                         ("[turntable]\nchannel = \"x\"\nnode_id = 1.5\n", "whole number"),
                         ("[turntable]\nkind = \"serial\"\nport = \"x\"\nspeed_presets = [0, 1]\n", "speed_presets"),
-                        ("[turntable]\nchannel = \"x\"\nconsumer_ms = 100\n", "consumer_ms")):
+                        ("[turntable]\nchannel = \"x\"\nconsumer_ms = 100\n", "consumer_ms"),
+                        ("[turntable]\nchannel = \"x\"\ncan_link = 1\n", "true or false")):
         config = tmp_path / "t.toml"
         config.write_text(body)
         assert main(["turntable", "--config", str(config), "status"]) == 2
         err = capsys.readouterr().err
         assert words in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    config.write_text("[turntable]\ncan_link = true\nhost_timeout_ms = 1000\n")  # both settable from a config
+    assert main(can_cli(endpoints) + ["--config", str(config), "status"]) == 0, capsys.readouterr().err
 
 
 def test_opening_the_drive_never_resumes_the_last_velocity(chamber):
