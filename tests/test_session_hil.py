@@ -81,6 +81,23 @@ def test_row_by_row_device_timed_against_the_truth(chamber, tmp_path):
     assert json.loads((result.path / "metadata.json").read_text())["instruments"]["powermeter"]
 
 
+def test_time_synchronised_steps_keep_the_plans_intervals_from_one_origin(chamber, tmp_path):
+    """sync = "time": step k at t0 + t_k, t0 the crossing of the start angle, fixed once crossed."""
+    result, latches = _run(chamber, tmp_path, plan="row-by-row", sync="time")
+    s = result.summary
+    assert s["ended"] == "done" and s["sync"] == "time" and s["steps_latched"] == 16 and len(latches) == 16
+    steps = s["steps_detail"]
+    true_ns = np.array([e["host_ns"] for e in latches])
+    origin_ns = true_ns - np.array([st["plan_t_s"] for st in steps]) * 1e9  # t0 as each true latch implies it
+    spread_us = np.abs(origin_ns - np.median(origin_ns)) / 1e3
+    assert np.percentile(spread_us, 99) <= 150, spread_us  # the latch error's margin (the test above)
+    assert len({st["planned_ns"] - round(st["plan_t_s"] * 1e9) for st in steps}) <= 2, "one origin (ns rounding)"
+    true_angle = np.array(chamber[1].call("angles", times_ns=true_ns.tolist())["angles_deg"])
+    assert np.median(np.abs(true_angle - [st["angle_deg"] for st in steps])) <= ANGLE_MEDIAN_DEG
+    events = read_run(result.path)["streams"]["events"]
+    assert sum(e.get("event") == "time origin fixed: the table crossed the start angle" for e in events) == 1
+
+
 def test_direct_switching_collapses_and_flip_budget_does_not(chamber, tmp_path):
     direct, _ = _run(chamber, tmp_path, plan="direct")
     assert direct.summary["collapse_events"] >= 1, "the whole table at once: the beam collapses for an instant"

@@ -44,11 +44,24 @@ class TimedSteps:
         self.lock = run.inst.keeper.port_lock
         self.steps = run.steps
         self.first = 0  # steps before it have latched
+        self.t0_ns: int | None = None  # sync = "time": the crossing of the start angle, once passed
 
     def predict(self, line, step) -> int:
         if self.run.spec.sync == "angle":
             return line.time_at(step.angle_deg)
-        return line.time_at(self.run.spec.from_deg) + int(step.plan_t_s * 1e9)
+        return self.origin_ns(line) + int(step.plan_t_s * 1e9)
+
+    def origin_ns(self, line) -> int:
+        """t0 for sync = "time": the predicted crossing of the start angle, refined until the table
+        has passed it and fixed from then on, so every deadline is t0 + t_k from one origin and a
+        time-synchronised run does not follow the angle."""
+        if self.t0_ns is not None:
+            return self.t0_ns
+        t0 = line.time_at(self.run.spec.from_deg)
+        if t0 <= time.monotonic_ns():
+            self.t0_ns = t0
+            log.info("time origin fixed: the table crossed the start angle", from_deg=self.run.spec.from_deg)
+        return t0
 
     def done(self) -> bool:
         while self.first < len(self.steps) and self.steps[self.first].latched_us is not None:
