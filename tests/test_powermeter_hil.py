@@ -112,6 +112,16 @@ def test_timeout_and_disconnect_recover(chamber):
         assert pm.query("*OPC?") == "1", "the timed-out measurement was aborted"
 
 
+def test_closing_one_meter_leaves_another_open(chamber):
+    """pyvisa shares one ResourceManager per process: a driver that closed it on its way out
+    closed every other session too (a measured run's meter, while a second driver came and went)."""
+    endpoints, _ = chamber
+    with PowerMeter(endpoints["powermeter"]) as kept:
+        with pytest.raises(PowerMeterError, match="no answer"):  # closed on its way out
+            PowerMeter("TCPIP::127.0.0.1::9::SOCKET", timeout_ms=300).open()
+        assert kept.query("*IDN?") == kept.identity
+
+
 def test_no_instrument_is_a_clear_error():
     with pytest.raises(PowerMeterError, match="no answer to \\*IDN\\?.*resource string"):
         PowerMeter("TCPIP::127.0.0.1::9::SOCKET", timeout_ms=300).open()

@@ -85,12 +85,14 @@ class PowerMeter:
         log.info("power meter connected", resource=self.resource, identity=self.identity)
 
     def close(self) -> None:
-        for thing in (self.inst, self.rm):
-            if thing is not None:
-                try:
-                    thing.close()
-                except Exception:  # closing a dead session must not hide why it died
-                    pass
+        """Closes this meter's session only: pyvisa shares one ResourceManager per VISA library in
+        a process, and closing it closes every session opened through it (another meter's, the
+        measured run's while a second driver came and went)."""
+        if self.inst is not None:
+            try:
+                self.inst.close()
+            except Exception:  # closing a dead session must not hide why it died
+                pass
         self.inst = self.rm = None
 
     def reconnect(self) -> None:
