@@ -35,7 +35,8 @@ SCHEMA: dict[str, tuple[str, ...]] = {
                            "counts_per_deg", "ripple", "ripple_hz", "soft_min_deg", "soft_max_deg", "hard_min_deg",
                            "hard_max_deg", "following_window_deg"),
     "drive_emulator": ("sample_time_object", "clock_offset_us", "clock_drift_ppm"),
-    "ris_emulator": ("baud", "processing_delay_s", "clock_offset_us", "clock_drift_ppm", "queue_depth", "seed"),
+    "ris_emulator": ("baud", "processing_delay_s", "clock_offset_us", "clock_drift_ppm", "queue_depth",
+                     "timed_latch_queue", "seed"),
 }
 
 

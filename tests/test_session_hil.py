@@ -135,6 +135,29 @@ def test_host_timing_writes_each_step_on_its_deadline(chamber, tmp_path):
     assert s["collapse_events"] == 0
 
 
+def test_a_controller_without_the_timed_latch_queue_is_host_timed_by_default(tmp_path):
+    """timing defaults to what INFO reports: device with the queue, host without it; device
+    timing asked of a controller without the queue is refused before anything moves."""
+    small = tmp_path / "small.toml"
+    small.write_text("[ris_emulator]\ntimed_latch_queue = false\n")
+    runs = tmp_path / "runs"
+    with emulator("--config", str(small)) as (ep, _), BackdoorClient(ep["backdoor"]) as backdoor:
+        with connect(sections_from_endpoints(ep)) as inst:
+            at_deg = backdoor.call("turntable")["position_deg"]
+            with pytest.raises(ConfigError, match=r'timing = "device": this RIS controller has no timed latch queue'):
+                run(SessionSpec(name="t", timing="device"), config.load(None), inst, runs)
+            assert backdoor.call("turntable")["position_deg"] == at_deg and not runs.exists()
+            before = backdoor.call("latches")["count"]
+            result = run(SessionSpec(name="t", clock_history_s=1.0), config.load(None), inst, runs)
+            latches = backdoor.call("latches", since=before)["latches"]
+    s = result.summary
+    assert s["ended"] == "done" and s["timing"] == "host" and s["steps_latched"] == 16
+    assert 'timing = "host"' in (result.path / "session.toml").read_text()
+    assert len(latches) >= 16 and not any(e["source"] == "schedule" for e in latches)
+    events = read_run(result.path)["streams"]["events"]
+    assert not any(e.get("level") == "error" for e in events), [e for e in events if e.get("level") == "error"]
+
+
 def test_step_cpus_it_may_not_use_are_refused_before_anything_moves(chamber, tmp_path):
     inst, backdoor = chamber
     at_deg = backdoor.call("turntable")["position_deg"]

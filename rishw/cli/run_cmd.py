@@ -50,7 +50,7 @@ def cmd_run(args) -> int:
         for name, path in sorted(session.presets().items()):
             spec = session.load(name)
             print(f"{name:20s} {spec.plan:12s} {spec.from_deg:g} -> {spec.to_deg:g} deg at {spec.speed_deg_s:g} "
-                  f"deg/s, sync {spec.sync}, timing {spec.timing}")
+                  f"deg/s, sync {spec.sync}, timing {spec.timing or 'auto'}")
         return 0
     if not args.session:
         raise ConfigError("give a SESSION (a TOML file or a preset name; rishw run --list shows the presets)")

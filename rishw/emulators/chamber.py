@@ -13,6 +13,7 @@ import threading
 import time
 from dataclasses import dataclass
 
+import firmware_protocol as fp
 from rishw.config import Config, build
 from rishw.emulators.backdoor import BackdoorServer
 from rishw.emulators.clock import DeviceClock
@@ -23,7 +24,7 @@ from rishw.emulators.positioner import PositionerFrontend
 from rishw.emulators.powermeter import PowerMeter
 from rishw.emulators.powermeter_server import PowerMeterServer
 from rishw.emulators.slcan_adapter import SlcanAdapter
-from rishw.emulators.ris_device import RisDevice
+from rishw.emulators.ris_device import ALL_CAPABILITIES, RisDevice
 from rishw.emulators.ris_frontend import RisFrontend
 from rishw.emulators.world import World
 from rishw.errors import ConfigError
@@ -41,6 +42,7 @@ class RisEmulatorSettings:
     clock_offset_us: float = 0.0
     clock_drift_ppm: float = 0.0
     queue_depth: int = 32
+    timed_latch_queue: bool = True  # false: a smaller controller's, without SCHEDULE (PROTOCOL.md 3)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -54,6 +56,8 @@ class RisEmulatorSettings:
             raise ConfigError(f"clock_offset_us={self.clock_offset_us!r}: must be >= 0")
         if not (isinstance(self.queue_depth, int) and 1 <= self.queue_depth <= 255):
             raise ConfigError(f"queue_depth={self.queue_depth!r}: must be from 1 to 255")
+        if not isinstance(self.timed_latch_queue, bool):
+            raise ConfigError(f"timed_latch_queue={self.timed_latch_queue!r}: must be true or false")
 
 
 class Chamber:
@@ -72,7 +76,8 @@ class Chamber:
         self.runtime_dir = runtime_dir or tempfile.mkdtemp(prefix="rishw-emu-")
         s = self.settings
         self.clock = DeviceClock(s.clock_offset_us, s.clock_drift_ppm)
-        self.ris_device = RisDevice(self.world, self.clock, s.queue_depth)
+        caps = ALL_CAPABILITIES if s.timed_latch_queue else ALL_CAPABILITIES & ~fp.CAP_SCHEDULE
+        self.ris_device = RisDevice(self.world, self.clock, s.queue_depth, capabilities=caps)
         self.ris_pty = PtyPort(os.path.join(self.runtime_dir, "ris"))
         self.ris_tcp = TcpPort()
         self.ris = RisFrontend(self.ris_device, [self.ris_pty, self.ris_tcp], s.baud, s.processing_delay_s, s.seed)

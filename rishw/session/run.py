@@ -14,7 +14,7 @@ from __future__ import annotations
 import platform
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib.metadata import version
 from pathlib import Path
 
@@ -110,12 +110,18 @@ class Run:
             raise ConfigError(f"session plan {spec.plan!r} is for a {plan.shape[0]} x {plan.shape[1]}, "
                               f"{plan.bits}-bit surface; the controller drives {info.rows} x {info.cols}, "
                               f"{info.bits} bit(s): give the chamber's [surface] in --config; nothing moved")
-        if spec.timing == "device" and not info.capabilities & fp.CAP_SCHEDULE:
+        if spec.timing is None:  # the default: what the controller can do
+            self.spec = spec = replace(spec, timing="device" if self._can_book() else "host")
+        if spec.timing == "device" and not self._can_book():
             raise ConfigError("session timing = \"device\": this RIS controller has no timed latch queue "
                               "(INFO capabilities); use timing = \"host\"; nothing moved")
         self._step_cpus = step_cpus(self.chamber.get("ris", {}))
         self.steps = step_records(plan, self.inst.ris.crc_of)
         return plan
+
+    def _can_book(self) -> bool:
+        """Whether the controller has the queue of timed latches (INFO capabilities)."""
+        return bool(self.inst.ris.info.capabilities & fp.CAP_SCHEDULE)
 
     # ------------------------------------------------------------------ phases
     def _prepare(self) -> None:
@@ -234,8 +240,9 @@ class Run:
         if self._host_steps is not None:
             self._host_steps.close()
         try:
-            with inst.keeper.port_lock:
-                inst.ris.cancel_schedule()
+            if self._can_book():  # a controller without the queue has nothing pending
+                with inst.keeper.port_lock:
+                    inst.ris.cancel_schedule()
         except RishwError as exc:
             log.error("pending timed latches not cancelled", error=str(exc))
         self._stop_acquisition()

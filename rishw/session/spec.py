@@ -32,7 +32,7 @@ class SessionSpec:
     flips: int = 16  # flip-budget: most elements flipped in one step
     switch_deg: float | None = None  # direct: the switch angle (default: the middle of the move)
     sync: str = "angle"
-    timing: str = "device"
+    timing: str | None = None  # device where the controller's INFO reports the timed latch queue, else host
     preroll_deg: float = 5.0  # run-up before from_deg, so the table is at constant velocity there
     postroll_deg: float = 1.0  # run-down past to_deg, still measured
     clock_history_s: float = 20.0  # device timing waits for this much clock fit history
@@ -53,7 +53,7 @@ class SessionSpec:
             raise ConfigError(f"session plan = {self.plan!r}: must be one of {', '.join(plans.NAMES)}")
         if self.sync not in SYNCS:
             raise ConfigError(f"session sync = {self.sync!r}: must be one of {', '.join(SYNCS)}")
-        if self.timing not in TIMINGS:
+        if self.timing is not None and self.timing not in TIMINGS:
             raise ConfigError(f"session timing = {self.timing!r}: must be one of {', '.join(TIMINGS)}")
         for key in ("from_deg", "to_deg"):
             number(key, -360, 360)
