@@ -76,7 +76,13 @@ def test_row_by_row_device_timed_against_the_truth(chamber, tmp_path):
     rebuilt = samples_from_readings(streams["readings"], streams["position"], streams["steps"])
     assert [(r["t_ns"], r["dbm"], r["step"]) for r in rebuilt] == [(r["t_ns"], r["dbm"], r["step"])
                                                                   for r in streams["samples"]]
-    assert (result.path / "run.h5").exists() and (result.path / "level.png").exists()
+    # each step on disk once, complete: its angle at the switch and its error, as in the summary
+    assert [(st["index"], st["angle_error_deg"]) for st in streams["steps"]] == \
+        [(st["index"], st["angle_error_deg"]) for st in steps]
+    import h5py
+    with h5py.File(result.path / "run.h5") as h5:
+        assert np.allclose(h5["steps/angle_error_deg"][:], [st["angle_error_deg"] for st in steps])
+    assert (result.path / "level.png").exists()
     assert any(e.get("event") == "run ended" and e.get("ended") == "done" for e in on_disk["streams"]["events"])
     assert json.loads((result.path / "metadata.json").read_text())["instruments"]["powermeter"]
 

@@ -268,9 +268,14 @@ class LinkBus(can.BusABC):
             wait = None if deadline is None else max(0.0, deadline - time.monotonic())
             if not select.select([self._sock], [], [], wait)[0]:
                 return None
-            chunk = self._sock.recv(65536)
+            try:
+                chunk = self._sock.recv(65536)
+            except OSError as exc:  # reset: it died with our frames unread
+                chunk, why = b"", f"; {exc}"
+            else:
+                why = ""
             if not chunk:
-                raise can.CanOperationError(f"the CAN link process ended (exit code {self._proc.poll()})")
+                raise can.CanOperationError(f"the CAN link process ended (exit code {self._proc.poll()}{why})")
             *lines, self._buffer = (self._buffer + chunk).split(b"\n")
             self._lines = lines
         return json.loads(self._lines.pop(0))

@@ -33,7 +33,7 @@ from rishw.session.device_timing import DeviceTimedSteps
 from rishw.session.host_timing import HostTimedSteps, step_cpus
 from rishw.session.instruments import Instruments
 from rishw.session.spec import SessionSpec
-from rishw.session.steps import StepRecord, step_records
+from rishw.session.steps import StepRecord, SwitchLog, step_records
 from rishw.session.finalize import finalize_apart
 from rishw.store import RunWriter, read_stream
 
@@ -72,6 +72,7 @@ class Run:
         fit = self._fit = AngleFit(self.spec.speed_deg_s)
         listener = self._position_listener(fit)
         writer = self.writer = RunWriter(self.runs_root, self.spec.name)
+        self._switches = SwitchLog(writer.append)
         ended, moved, sink = "done", False, None
         try:  # from the moment the run directory exists: a signal now still ends it with a summary
             sink = lambda event: writer.append("events", event)  # noqa: E731
@@ -176,7 +177,9 @@ class Run:
 
     def check(self) -> None:
         """Called by the step loops: a dead link, a drive fault, a failed acquisition or a table
-        that stopped turning ends the run at once, not when the steps time out."""
+        that stopped turning ends the run at once, not when the steps time out. (And the steps
+        latched a moment ago go to disk.)"""
+        self._switches.write_ready()
         sample = self.turntable.latest()
         fault = self.turntable.fault()
         if fault:
@@ -196,13 +199,14 @@ class Run:
     def _position_listener(self, fit: AngleFit):
         def on_position(sample) -> None:
             fit.add(sample)
-            self.writer.append("position", {"t_ns": sample.t_ns, "angle_deg": sample.angle_deg,
-                                            "velocity_deg_s": sample.velocity_deg_s})
+            record = {"t_ns": sample.t_ns, "angle_deg": sample.angle_deg, "velocity_deg_s": sample.velocity_deg_s}
+            self.writer.append("position", record)
+            self._switches.on_position(record)
             self.progress(angle_deg=sample.angle_deg)
         return on_position
 
     def on_latched(self, step: StepRecord) -> None:
-        self.writer.append("steps", step.to_json())
+        self._switches.on_latched(step)  # on disk once its angle at the switch can be fitted
         self.progress(step=step.index)
 
     def _acquire(self) -> None:
@@ -273,17 +277,11 @@ class Run:
 
     def _write_results(self, ended: str) -> dict:
         writer, surface = self.writer, self.cfg.surface
-        logged = {s["index"] for s in read_stream_now(writer, "steps")}
-        for step in self.steps:
-            if step.index not in logged:  # not latched: still recorded, with what was planned
-                writer.append("steps", step.to_json())
         position = read_stream_now(writer, "position")
+        self._switches.write_rest(self.steps, position)  # not latched: still recorded, with what was planned
         acq = getattr(self, "_acq_result", None)
         t_ns = acq.t_ns if acq is not None else np.zeros(0, dtype=np.int64)
         dbm = acq.dbm if acq is not None else np.zeros(0)
-        latched = [s for s in self.steps if s.latched_ns is not None]
-        for step, angle in zip(latched, analysis.angles_at_switches([s.latched_ns for s in latched], position)):
-            step.angle_at_switch_deg = angle
         steps = [s.to_json() for s in self.steps]
         angle = analysis.angles_at(t_ns, position)
         active = analysis.active_steps(t_ns, steps)

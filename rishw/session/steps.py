@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import threading
+from collections import deque
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+
+from rishw.session.analysis import angles_at_switches
+
+SWITCH_WINDOW_S = 0.1  # the angle at a switch: a robust line through the positions this close to it
 
 
 @dataclass
@@ -62,3 +68,42 @@ def step_records(plan, crc_of) -> list[StepRecord]:
                                       int(len(step.flips))))
         table = step.table
     return records
+
+
+class SwitchLog:
+    """Writes each latched step to the run's steps stream once the position stream covers the
+    window its angle at the switch is fitted in, so each record goes to disk once and complete
+    (the angle at the switch and its error), a fraction of a second after its latch; at the end
+    the rest, latched or not, with the positions there are."""
+
+    def __init__(self, append) -> None:
+        self.append = append  # (stream, record)
+        self.lock = threading.Lock()
+        self.recent: deque = deque(maxlen=512)  # position records, ~5 s at the drive's 100 Hz
+        self.waiting: deque = deque()  # latched, not yet written (the session's thread only)
+        self.written: set[int] = set()
+
+    def on_position(self, record: dict) -> None:  # the driver's thread
+        with self.lock:
+            self.recent.append(record)
+
+    def on_latched(self, step: StepRecord) -> None:
+        self.waiting.append(step)
+
+    def write_ready(self) -> None:
+        with self.lock:
+            position = list(self.recent)
+        while self.waiting and position and self.waiting[0].latched_ns + SWITCH_WINDOW_S * 1e9 < position[-1]["t_ns"]:
+            self._write(self.waiting.popleft(), position)
+
+    def write_rest(self, steps: list[StepRecord], position: list[dict]) -> None:
+        for step in steps:
+            if step.index not in self.written:
+                self._write(step, position)
+        self.waiting.clear()
+
+    def _write(self, step: StepRecord, position: list[dict]) -> None:
+        if step.latched_ns is not None:
+            step.angle_at_switch_deg = angles_at_switches([step.latched_ns], position, SWITCH_WINDOW_S)[0]
+        self.append("steps", step.to_json())
+        self.written.add(step.index)
