@@ -235,6 +235,34 @@ def test_the_driver_follows_latched_reports(chamber):
         np.testing.assert_array_equal(true_table(backdoor), TABLES[0])
 
 
+def test_a_write_trusting_the_table_also_writes_what_a_timed_latch_changed(chamber):
+    """write_table(verify=False) after a timed latch whose LATCHED report nobody has read yet
+    (it ran; the report waits in the port), and before one that has not run yet."""
+    endpoints, backdoor = chamber
+    with RisController(endpoints["ris"]) as ris:
+        ris.write_table(TABLES[0])
+        ris.schedule(ris.time_us() + 100_000, {3: TABLES[1][3]})
+        time.sleep(0.5)  # it latched; its report is unread
+        ris.write_table(TABLES[0], verify=False)
+        np.testing.assert_array_equal(true_table(backdoor), TABLES[0])
+        ris.schedule(ris.time_us() + 300_000, {5: TABLES[1][5]})
+        written_us = ris.write_table(TABLES[2], verify=False)  # before it runs (on a host not too busy)
+        [latched] = ris.poll_events(2.0)
+        wanted = TABLES[2].copy()
+        if latched.t_us > written_us:  # whichever latched last holds row 5
+            wanted[5] = TABLES[1][5]
+        np.testing.assert_array_equal(true_table(backdoor), wanted)
+        host_knows_the_truth(ris, backdoor)
+
+
+def test_a_far_future_latch_at_leaves_the_controller_answering(chamber):
+    endpoints, backdoor = chamber
+    with RisController(endpoints["ris"]) as ris:
+        ris.write_row(0, TABLES[1][0])  # staged: a timed latch needs something to latch
+        ris.latch_at(2**63)  # valid, and never due
+        assert ris.status().latches == 0 and ris.time_us() > 0, "the controller still answers"
+
+
 def test_clock_fit_tracks_the_device_and_starts_afresh_after_a_restart():
     with emulator("--drift-ppm", "50") as (endpoints, _), BackdoorClient(endpoints["backdoor"]) as backdoor, \
             RisController(endpoints["ris"]) as ris:

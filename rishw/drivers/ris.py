@@ -176,8 +176,15 @@ class RisController(RisLink):
                             f"check the controller's supply", actual)
 
     def _stage_and_latch(self, table: np.ndarray) -> int:
-        known = self.table
-        rows = list(range(table.shape[0])) if known is None else [int(m) for m in np.flatnonzero((known != table).any(axis=1))]
+        """Every row that differs from `table` as known, and every row a timed latch not yet
+        reported may have changed (its LATCHED report unread, or still to come): written too,
+        what the surface shows after this latch is `table` whichever came first."""
+        known = None if None in self._timed.values() else self.table  # a pending LATCH_AT: anything
+        if known is None:
+            rows = list(range(table.shape[0]))
+        else:
+            timed = {m for rows in self._timed.values() for m in rows}
+            rows = sorted(timed | {int(m) for m in np.flatnonzero((known != table).any(axis=1))})
         packed = self.packed_rows(table)
         chunks = self.chunks(rows)
         ack = None
