@@ -110,6 +110,8 @@ def test_direct_switching_collapses_and_flip_budget_does_not(chamber, tmp_path):
     budget, _ = _run(chamber, tmp_path, plan="flip-budget")
     assert budget.summary["collapse_events"] == 0
     assert budget.summary["median_abs_error_db"] <= 1.0
+    assert abs(budget.summary["worst_level_db"] - budget.summary["sim_worst_level_db"]) <= 1.0
+    assert budget.summary["crc_mismatches"] == direct.summary["crc_mismatches"] == 0
 
 
 def test_host_timing_writes_each_step_on_its_deadline(chamber, tmp_path):

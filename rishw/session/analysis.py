@@ -108,6 +108,7 @@ def summarize(spec, steps: list[dict], samples: dict, lost_samples: int, ended: 
         "plan": spec.plan, "sync": spec.sync, "timing": spec.timing,
         "steps": len(steps), "steps_latched": sum(1 for s in steps if s.get("latched_us") is not None),
         "late_steps": sum(1 for s in steps if s.get("late")),
+        "crc_mismatches": sum(1 for s in steps if s.get("crc_ok") is False),  # LATCHED's table CRC not the plan's
         "lateness_us": percentiles(s.get("lateness_us") for s in steps) if spec.timing == "host" else None,
         "cpu_lost_us": percentiles(s.get("cpu_lost_us") for s in steps) if spec.timing == "host" else None,
         "latch_error_us": percentiles(s.get("latch_error_us") for s in steps),
@@ -116,6 +117,7 @@ def summarize(spec, steps: list[dict], samples: dict, lost_samples: int, ended: 
         "lost_samples": int(lost_samples),
         "worst_level_dbm": float(samples["dbm"][worst]) if worst is not None else None,
         "worst_level_db": float(level_db[worst]) if worst is not None else None,
+        "sim_worst_level_db": float(np.nanmin(sim[in_move])) if np.isfinite(sim[in_move]).any() else None,
         "median_abs_error_db": float(np.median(np.abs(level_db[both] - sim[both]))) if both.any() else None,
         "collapse_events": collapse_events(level_db[in_move], sim[in_move]),
         "ended": ended,

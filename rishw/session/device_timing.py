@@ -190,4 +190,7 @@ class DeviceTimedSteps(TimedSteps):
                     step.latched_us = event.t_us
                     step.latched_ns = self.ris.clock.host_ns(event.t_us)
                     step.crc_ok = event.crc == batch[-1].crc  # the table after the booking's last step
+                    if not step.crc_ok:
+                        log.error("step latched, but the surface does not hold the plan's table after it",
+                                  step=step.index, crc=f"0x{event.crc:04x}", wanted=f"0x{batch[-1].crc:04x}")
                     self.run.on_latched(step)
