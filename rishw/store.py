@@ -126,8 +126,7 @@ def read_run(path: Path) -> dict:
         raise RishwError(f"{path}: not a run directory (no events.jsonl); give a folder under runs/")
     run = {"path": str(path), "streams": {s: read_stream(path, s) for s in STREAMS}}
     for name in ("summary", "metadata", "chamber"):
-        file = path / f"{name}.json"
-        run[name] = json.loads(file.read_text()) if file.exists() else None
+        run[name] = _read_json(path / f"{name}.json")
     run["finished"] = run["summary"] is not None
     streams = run["streams"]
     run["samples_rebuilt"] = not run["finished"] and not streams["samples"] and bool(streams["readings"])
@@ -138,12 +137,28 @@ def read_run(path: Path) -> dict:
     return run
 
 
+def _read_json(file: Path):
+    """A run's JSON file, None if it is not there (yet); a damaged one is an error that names it."""
+    if not file.exists():
+        return None
+    try:
+        return json.loads(file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise RishwError(f"{file}: damaged, not JSON ({exc}); the run's .jsonl streams still hold its records") from None
+
+
 def list_runs(root: Path) -> list[dict]:
+    """Every run under root; one with a damaged summary is listed as such, not the end of the list."""
+    if not Path(root).is_dir():
+        raise RishwError(f"{root}: no such folder; give the folder that holds the runs (rishw runs list DIR; default: runs)")
     out = []
     for path in sorted(Path(root).glob("*/events.jsonl")):
-        summary = path.parent / "summary.json"
-        info = json.loads(summary.read_text()) if summary.exists() else None
-        out.append({"path": str(path.parent), "finished": info is not None, "summary": info})
+        try:
+            info, damaged = _read_json(path.parent / "summary.json"), None
+        except RishwError as exc:
+            info, damaged = None, str(exc)
+        out.append({"path": str(path.parent), "finished": info is not None, "summary": info} |
+                   ({"damaged": damaged} if damaged else {}))
     return out
 
 

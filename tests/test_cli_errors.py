@@ -264,12 +264,28 @@ def test_a_bug_is_one_line_and_the_traceback_only_on_request(capsys, monkeypatch
     ('timing = "soon"\n', "session timing = 'soon'"),
     ('plan = "row-by-row"\nswitch_deg = 5\n', "only the direct plan has one switch"),
     ('plan = [1, 2\n', "not valid TOML"),
+    ('name = 5\n', "give a name (in quotes)"),
+    ('preroll_deg = 0\n', "session preroll_deg = 0: give a run-up"),
+    ('speed_deg_s = 0.0001\n', "session speed_deg_s = 0.0001: the move from 0 to 10 deg would take 1e+05 s"),
+    ('plan = "direct"\nsteps = 8\n', "steps = 8: the direct plan has none"),
+    ('plan = "row-by-row"\nflips = 8\n', "flips = 8: the row-by-row plan has none"),
+    ('from_deg = 170\nto_deg = 179.5\n', "to_deg + postroll_deg = 180.5 deg is outside the turntable's soft limits"),
 ])
 def test_bad_session_files_name_the_key_and_nothing_moves(capsys, tmp_path, text, needle):
     session = tmp_path / "bad.toml"
     session.write_text(text)
     assert needle in fails(capsys, "run", str(session), "--emulated", "--out", str(tmp_path / "runs"))
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
+
+
+def test_runs_of_a_missing_folder_or_with_a_damaged_summary(capsys, tmp_path):
+    assert "no such folder" in fails(capsys, "runs", "list", str(tmp_path / "nothing"))
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "events.jsonl").write_text("")
+    (tmp_path / "a" / "summary.json").write_text("{bad")
+    assert "summary.json: damaged, not JSON" in fails(capsys, "runs", "show", str(tmp_path / "a"))
+    assert main(["runs", "list", str(tmp_path)]) == 0, "one damaged run does not end the list"
+    assert "DAMAGED summary.json" in capsys.readouterr().out
 
 
 def test_run_needs_a_session_and_a_chamber(capsys, tmp_path):

@@ -14,7 +14,7 @@ from emulator_process import emulator
 from rishw import config
 from rishw.emulators.backdoor import BackdoorClient
 from rishw.errors import ConfigError
-from rishw.session import SessionSpec, connect, run, sections_from_endpoints
+from rishw.session import SessionSpec, connect, emulated_sections, run, sections_from_endpoints
 from rishw.session.analysis import samples_from_readings
 from rishw.store import read_run
 from toggling_plan import toggling_plan
@@ -164,6 +164,34 @@ def test_a_controller_without_the_timed_latch_queue_is_host_timed_by_default(tmp
     assert len(latches) >= 16 and not any(e["source"] == "schedule" for e in latches)
     events = read_run(result.path)["streams"]["events"]
     assert not any(e.get("level") == "error" for e in events), [e for e in events if e.get("level") == "error"]
+
+
+def test_an_emulated_chamber_keeps_the_configs_settings_but_not_its_instruments(tmp_path):
+    """--emulated --config FILE: the emulator says where the instruments are and what they are;
+    the file still says how to drive them (it was dropped whole: its soft limits went unused)."""
+    file = tmp_path / "chamber.toml"
+    file.write_text('[ris]\nport = "/dev/ttyUSB9"\nstep_cpus = [0]\n[turntable]\nchannel = "can0"\n'
+                    'counts_per_deg = 1.0\nmin_deg = -20.0\ncan_link = true\n'
+                    '[powermeter]\nresource = "TCPIP::10.0.0.9::5025::SOCKET"\ntimeout_ms = 3000\n')
+    ep = {"ris_tcp": "socket://127.0.0.1:1", "ris_baud": 115200, "ris_processing_delay_s": 1e-4,
+          "powermeter": "TCPIP::127.0.0.1::2::SOCKET", "turntable_can": {
+              "interface": "slcan", "channel_tcp": "socket://127.0.0.1:3", "bitrate": 500000, "node_id": 1,
+              "counts_per_deg": 10000}}
+    s = emulated_sections(ep, config.load(file))
+    assert s["ris"] == {"port": "socket://127.0.0.1:1", "baud": 115200, "processing_delay_s": 1e-4, "step_cpus": [0]}
+    assert (s["turntable"]["channel"], s["turntable"]["counts_per_deg"]) == ("socket://127.0.0.1:3", 10000)
+    assert s["turntable"]["min_deg"] == -20.0 and s["turntable"]["can_link"] is True
+    assert s["powermeter"] == {"resource": "TCPIP::127.0.0.1::2::SOCKET", "timeout_ms": 3000}
+
+
+def test_a_plan_for_another_surface_is_refused_by_its_shape(chamber, tmp_path):
+    """An 8-row [surface] against the 16-row controller: the shape is the error, not the plan's
+    steps (16 do not fit 8 rows, which is what the plan would have said first)."""
+    inst, backdoor = chamber
+    at_deg = backdoor.call("turntable")["position_deg"]
+    with pytest.raises(ConfigError, match=r"is for a 8 x 16, 1-bit surface; the controller drives 16 x 16"):
+        run(SessionSpec(name="t"), config.load(None, {("surface", "rows"): (8, "--rows")}), inst, tmp_path)
+    assert backdoor.call("turntable")["position_deg"] == at_deg and not any(tmp_path.iterdir())
 
 
 def test_step_cpus_it_may_not_use_are_refused_before_anything_moves(chamber, tmp_path):

@@ -24,6 +24,14 @@ def add_surface_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--feed", metavar="KIND", help="horn (default), uniform, or file:AMPLITUDE,PHASE")
 
 
+def surface_args(args: argparse.Namespace) -> tuple[str, ...]:
+    """--config and the surface flags given, for an emulated chamber started for this command:
+    it then emulates the surface the command plans for."""
+    flags = (("--config", args.config), ("--rows", args.rows), ("--cols", args.cols), ("--freq", args.freq),
+             ("--bits", args.bits), ("--spacing", args.spacing), ("--feed", args.feed))
+    return tuple(part for flag, value in flags if value is not None for part in (flag, str(value)))
+
+
 def load_config(args: argparse.Namespace, schema=None) -> configuration.Config:
     overrides = {
         ("surface", "rows"): (args.rows, "--rows"),

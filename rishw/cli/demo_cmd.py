@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from rishw.cli.common import add_surface_flags, load_config, output_dir, writing
+from rishw.cli.common import add_surface_flags, load_config, output_dir, surface_args, writing
 from rishw.interrupts import Interrupted, signals_raise
 from rishw.priority import raise_thread_priority
 
@@ -23,7 +23,7 @@ def cmd_demo(args) -> int:
     cfg = load_config(args)
     out = output_dir(args.out)
     raise_thread_priority(why="rishw demo")
-    emulator_args = ("--config", args.config) if args.config else ()
+    emulator_args = surface_args(args)
     with signals_raise(), writing("--out", out):
         try:
             with Progress("demo") as progress:

@@ -6,7 +6,7 @@ import sys
 import threading
 from pathlib import Path
 
-from rishw.cli.common import add_surface_flags, load_config, output_dir, print_json
+from rishw.cli.common import add_surface_flags, load_config, output_dir, print_json, surface_args
 from rishw.errors import ConfigError, RishwError
 from rishw.interrupts import ESTOP, SIGNALS, Interrupted, signals_raise
 from rishw.priority import raise_thread_priority
@@ -58,7 +58,7 @@ def cmd_run(args) -> int:
     cfg = load_config(args)
     root = output_dir(args.out)
     raise_thread_priority(why="rishw run")  # before the drivers' threads, which inherit it
-    emulator_args = ("--config", args.config) if args.config else ()
+    emulator_args = surface_args(args)
     with signals_raise(SIGNALS + (ESTOP,)):
         try:
             with session.chamber(cfg, args.emulated, emulator_args) as (inst, sections, _):
@@ -164,7 +164,7 @@ def cmd_runs(args) -> int:
             "level_db": np.array([s["dbm"] for s in samples]), "sim_db": np.array([s["dbm"] for s in samples]) - offset}
     out = Path(args.out) if args.out else Path(args.path) / "level.png"
     analysis.figure(out, data, run["summary"]["steps_detail"] if run["summary"] else run["streams"]["steps"],
-                    f"{Path(args.path).name} (levels in dBm)")
+                    Path(args.path).name, ylabel="level (dBm)")
     print(f"wrote {out}")
     return 0
 
@@ -194,6 +194,6 @@ def _list_runs(runs: list[dict], key: str, as_json: bool) -> int:
     for r in runs:
         s = r["summary"]
         print(f"{r[key]}  " + (f"{s['plan']:12s} {s['collapse_events']} collapse(s), ended {s['ended']}"
-                               if s else "UNFINISHED"))
+                               if s else "DAMAGED summary.json" if r.get("damaged") else "UNFINISHED"))
     return 0
 

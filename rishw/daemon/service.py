@@ -243,6 +243,9 @@ def run_daemon(config_path: str | None, emulated: bool, socket_path: str | None,
         if listen:
             listeners.append((tcp_listener(listen, allow_remote), token))
         endpoints = None
+        if emulated and config_path:
+            raise ConfigError("give --config chamber.toml or --emulated, not both (the daemon's emulated chamber "
+                              "writes its own chamber config)")
         if emulated:
             chamber_file = work / "chamber.toml"
             endpoints, _ = stack.enter_context(emulator("--chamber-config", str(chamber_file)))

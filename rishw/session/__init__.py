@@ -5,7 +5,7 @@ from __future__ import annotations
 from contextlib import contextmanager
 from pathlib import Path
 
-from rishw.session.instruments import Instruments, connect, sections_from_endpoints, sections_of
+from rishw.session.instruments import Instruments, connect, emulated_sections, sections_from_endpoints, sections_of
 from rishw.session.run import Run, RunResult
 from rishw.session.spec import SessionSpec, load, presets
 
@@ -22,7 +22,7 @@ def chamber(cfg, emulated: bool = False, emulator_args: tuple[str, ...] = ()):
     from rishw.emulators.process import emulator
 
     with emulator(*emulator_args) as (endpoints, _):
-        sections = sections_from_endpoints(endpoints)
+        sections = emulated_sections(endpoints, cfg)
         with connect(sections) as inst:
             yield inst, sections, endpoints
 
@@ -32,4 +32,5 @@ def run(spec: SessionSpec, cfg, inst: Instruments, runs_root: Path, sections: di
     return Run(spec, cfg, inst, runs_root, sections, progress, plan).execute()
 
 
-__all__ = ["Instruments", "Run", "RunResult", "SessionSpec", "chamber", "connect", "load", "presets", "run"]
+__all__ = ["Instruments", "Run", "RunResult", "SessionSpec", "chamber", "connect", "emulated_sections", "load", "presets",
+           "run", "sections_from_endpoints"]

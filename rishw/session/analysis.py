@@ -124,7 +124,7 @@ def summarize(spec, steps: list[dict], samples: dict, lost_samples: int, ended: 
     }
 
 
-def figure(path, samples: dict, steps: list[dict], title: str):
+def figure(path, samples: dict, steps: list[dict], title: str, ylabel: str = "level (dB re broadside peak)"):
     """Received level against angle and time, the switches marked, the simulation overlaid (Fig. 8).
 
     Each trace is drawn through its minimum and maximum per PLOT_BINS stretch (every dip stays
@@ -139,7 +139,7 @@ def figure(path, samples: dict, steps: list[dict], title: str):
         ax.plot(*envelope(x, samples["level_db"]), lw=0.8, label="measured")
         ax.plot(*envelope(x, samples["sim_db"]), lw=0.8, ls="--", label="simulated (steady)")
         ax.set_xlabel(label)
-        ax.set_ylabel("level (dB re broadside peak)")
+        ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
     latched = [s for s in steps if s.get("latched_ns") is not None]
     marks = dict(color="grey", lw=0.4)

@@ -20,6 +20,21 @@ def sections_of(cfg) -> dict[str, dict]:
     return {name: cfg.section(name) for name in ("ris", "turntable", "powermeter")}
 
 
+# what says where an instrument is and what it is: an emulated chamber's own, never the config's
+DEVICE_KEYS = {"port", "baud", "kind", "channel", "interface", "bitrate", "node_id", "counts_per_deg", "gear_ratio",
+               "sample_time_index", "resource", "backend", "processing_delay_s"}
+
+
+def emulated_sections(ep: dict, cfg) -> dict[str, dict]:
+    """An emulated chamber's endpoints with the chamber config's other settings (soft limits,
+    step CPUs, the CAN link, heartbeats...): --emulated replaces the instruments, not how they
+    are driven."""
+    sections = sections_from_endpoints(ep)
+    for name, given in sections_of(cfg).items():
+        sections[name] |= {k: v for k, v in given.items() if k not in DEVICE_KEYS}
+    return sections
+
+
 def sections_from_endpoints(ep: dict, turntable: str = "can") -> dict[str, dict]:
     """The chamber config of an emulated chamber's endpoints (its backdoor is not a config)."""
     can = ep["turntable_can"]

@@ -106,11 +106,13 @@ class Run:
     def _check(self):
         spec, tt, info = self.spec, self.turntable, self.inst.ris.info
         spec.check_motion(tt.min_deg, tt.max_deg, tt.max_speed_deg_s)
+        geometry = self.cfg.surface.geometry
+        shape, bits = (self.given_plan.shape, self.given_plan.bits) if self.given_plan else (geometry.shape, geometry.bits)
+        if shape != (info.rows, info.cols) or bits != info.bits:  # before the plan: its errors would mislead
+            raise ConfigError(f"session plan {spec.plan!r} is for a {shape[0]} x {shape[1]}, {bits}-bit surface; "
+                              f"the controller drives {info.rows} x {info.cols}, {info.bits} bit(s): give the "
+                              f"chamber's [surface] in --config; nothing moved")
         plan = self.given_plan or spec.build_plan(self.cfg.surface)
-        if plan.shape != (info.rows, info.cols) or plan.bits != info.bits:
-            raise ConfigError(f"session plan {spec.plan!r} is for a {plan.shape[0]} x {plan.shape[1]}, "
-                              f"{plan.bits}-bit surface; the controller drives {info.rows} x {info.cols}, "
-                              f"{info.bits} bit(s): give the chamber's [surface] in --config; nothing moved")
         if spec.timing is None:  # the default: what the controller can do
             self.spec = spec = replace(spec, timing="device" if self._can_book() else "host")
         if spec.timing == "device" and not self._can_book():

@@ -19,6 +19,7 @@ from rishw.errors import ConfigError
 
 SYNCS = ("angle", "time")
 TIMINGS = ("device", "host")
+MIN_MOVE_S, MAX_MOVE_S = 0.001, 3600.0  # what a plan can be built for (rishw.plans)
 
 
 @dataclass(frozen=True)
@@ -48,7 +49,7 @@ class SessionSpec:
                 raise ConfigError(f"session {key} = {value!r}: must be {bound}")
 
         if not isinstance(self.name, str) or not self.name or any(c in self.name for c in "/\\\0"):
-            raise ConfigError(f"session name = {self.name!r}: give a name without slashes")
+            raise ConfigError(f"session name = {self.name!r}: give a name (in quotes) without slashes")
         if self.plan not in plans.NAMES:
             raise ConfigError(f"session plan = {self.plan!r}: must be one of {', '.join(plans.NAMES)}")
         if self.sync not in SYNCS:
@@ -59,6 +60,9 @@ class SessionSpec:
             number(key, -360, 360)
         number("speed_deg_s", positive=True)
         number("preroll_deg", 0, 90)
+        if self.preroll_deg == 0:
+            raise ConfigError("session preroll_deg = 0: give a run-up (> 0 deg, default 5), so the table turns at "
+                              "constant speed when it reaches from_deg")
         number("postroll_deg", 0, 90)
         number("clock_history_s", 0, 600)
         number("aperture_s", 1e-4, 1.0)
@@ -69,6 +73,10 @@ class SessionSpec:
         if self.to_deg <= self.from_deg:
             raise ConfigError(f"session to_deg = {self.to_deg!r}: must be above from_deg = {self.from_deg!r} "
                               f"(the table turns toward positive angles)")
+        if not MIN_MOVE_S <= self.duration_s <= MAX_MOVE_S:
+            raise ConfigError(f"session speed_deg_s = {self.speed_deg_s!r}: the move from {self.from_deg:g} to "
+                              f"{self.to_deg:g} deg would take {self.duration_s:.3g} s; give a speed for "
+                              f"{MIN_MOVE_S:g} to {MAX_MOVE_S:g} s")
         if self.switch_deg is not None:
             number("switch_deg", self.from_deg, self.to_deg)
             if self.plan != "direct":
@@ -117,6 +125,11 @@ def from_dict(data: dict, source: str) -> SessionSpec:
     unknown = sorted(set(data) - known)
     if unknown:
         raise ConfigError(f"{source}: unknown key {unknown[0]!r}; allowed: {', '.join(sorted(known))}")
+    plan = data.get("plan", SessionSpec.plan)
+    for key, users in (("steps", ("row-by-row", "flip-budget")), ("flips", ("flip-budget",))):
+        if key in data and plan in plans.NAMES and plan not in users:
+            raise ConfigError(f"{source}: {key} = {data[key]!r}: the {plan} plan has none (only "
+                              f"{' and '.join(users)}); remove it")
     try:
         return SessionSpec(**data)
     except ConfigError as exc:
