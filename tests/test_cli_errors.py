@@ -269,13 +269,20 @@ def test_a_bug_is_one_line_and_the_traceback_only_on_request(capsys, monkeypatch
     ('speed_deg_s = 0.0001\n', "session speed_deg_s = 0.0001: the move from 0 to 10 deg would take 1e+05 s"),
     ('plan = "direct"\nsteps = 8\n', "steps = 8: the direct plan has none"),
     ('plan = "row-by-row"\nflips = 8\n', "flips = 8: the row-by-row plan has none"),
-    ('from_deg = 170\nto_deg = 179.5\n', "to_deg + postroll_deg = 180.5 deg is outside the turntable's soft limits"),
 ])
 def test_bad_session_files_name_the_key_and_nothing_moves(capsys, tmp_path, text, needle):
     session = tmp_path / "bad.toml"
     session.write_text(text)
     assert needle in fails(capsys, "run", str(session), "--emulated", "--out", str(tmp_path / "runs"))
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
+
+
+def test_a_session_beyond_the_soft_limits_is_refused_once_the_chamber_is_known(capsys, tmp_path):
+    session = tmp_path / "far.toml"
+    session.write_text("from_deg = 170\nto_deg = 179.5\n")
+    assert main(["run", str(session), "--emulated", "--out", str(tmp_path / "runs")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()  # the chamber's log lines, then the one error line
+    assert "to_deg + postroll_deg = 180.5 deg is outside the turntable's soft limits" in err[-1], err
 
 
 def test_runs_of_a_missing_folder_or_with_a_damaged_summary(capsys, tmp_path):
