@@ -22,6 +22,7 @@ HOMING_METHOD, HOME_OFFSET = 0x6098, 0x607C
 QUICK_STOP_OPTION, DISABLE_OPERATION_OPTION, HALT_OPTION = 0x605A, 0x605C, 0x605D
 SAMPLE_TIME_US = 0x2100  # the emulated drive's optional manufacturer sample-time object
 PRODUCER_HEARTBEAT, CONSUMER_HEARTBEAT = 0x1017, 0x1016
+DEVICE_TYPE, DEVICE_NAME, IDENTITY = 0x1000, 0x1008, 0x1018  # CiA 301: 0x1000, 0x1018.1 mandatory
 
 MODE_PROFILE_POSITION, MODE_PROFILE_VELOCITY, MODE_HOMING = 1, 3, 6
 # option codes the driver relies on (CiA 402): quick stop on the quick-stop ramp, then Switch On
@@ -63,7 +64,7 @@ def fault_text(code: int) -> str:
     return f"0x{code:04X} {ERROR_TEXT.get(code, 'drive fault')}"
 
 
-def _var(name: str, index: int, sub: int, dtype: int, access: str = "rw", default: int = 0,
+def _var(name: str, index: int, sub: int, dtype: int, access: str = "rw", default: int | str = 0,
          pdo: bool = False) -> ODVariable:
     v = ODVariable(name, index, sub)
     v.data_type, v.access_type, v.default, v.pdo_mappable = dtype, access, default, pdo
@@ -75,8 +76,15 @@ def object_dictionary(node_id: int, sample_time_index: int | None = None) -> Obj
     sample_time_index, a manufacturer UNSIGNED32 microsecond sample time, PDO-mappable."""
     od = ObjectDictionary()
     od.node_id = node_id
-    od.add_object(_var("Device type", 0x1000, 0, odm.UNSIGNED32, "ro", 0x00020192))  # 402, servo
+    od.add_object(_var("Device type", DEVICE_TYPE, 0, odm.UNSIGNED32, "ro", 0x00020192))  # 402, servo
     od.add_object(_var("Error register", 0x1001, 0, odm.UNSIGNED8, "ro", 0))
+    od.add_object(_var("Manufacturer device name", DEVICE_NAME, 0, odm.VISIBLE_STRING, "const",
+                       "rishw emulated CiA 402 drive"))
+    identity = ODRecord("Identity object", IDENTITY)
+    for sub, name, value in ((0, "Highest sub-index supported", 4), (1, "Vendor-ID", 0), (2, "Product code", 0x402),
+                             (3, "Revision number", 0x00010000), (4, "Serial number", 1)):
+        identity.add_member(_var(name, IDENTITY, sub, odm.UNSIGNED8 if sub == 0 else odm.UNSIGNED32, "ro", value))
+    od.add_object(identity)
     consumer = ODArray("Consumer heartbeat time", CONSUMER_HEARTBEAT)
     consumer.add_member(_var("Number of entries", CONSUMER_HEARTBEAT, 0, odm.UNSIGNED8, "ro", 1))
     consumer.add_member(_var("Consumer heartbeat time 1", CONSUMER_HEARTBEAT, 1, odm.UNSIGNED32, "rw", 0))

@@ -84,7 +84,8 @@ def test_row_by_row_device_timed_against_the_truth(chamber, tmp_path):
         assert np.allclose(h5["steps/angle_error_deg"][:], [st["angle_error_deg"] for st in steps])
     assert (result.path / "level.png").exists()
     assert any(e.get("event") == "run ended" and e.get("ended") == "done" for e in on_disk["streams"]["events"])
-    assert json.loads((result.path / "metadata.json").read_text())["instruments"]["powermeter"]
+    instruments = json.loads((result.path / "metadata.json").read_text())["instruments"]
+    assert instruments["powermeter"] and instruments["turntable"]["identity"]["device_type"] == "0x00020192"
 
 
 def test_time_synchronised_steps_keep_the_plans_intervals_from_one_origin(chamber, tmp_path):
@@ -123,6 +124,9 @@ def test_host_timing_writes_each_step_on_its_deadline(chamber, tmp_path):
                  {"ris": {"processing_delay_s": 100e-6}})
     s = result.summary
     assert s["ended"] == "done" and s["steps_latched"] == 16 and s["lateness_us"] is not None
+    # what each step process got of SCHED_FIFO, pinning and mlockall, recorded (what it lacks: a list)
+    assert len({p["cpu"] for p in s["step_processes"]}) == 2 and all(isinstance(p["missing"], list)
+                                                                      for p in s["step_processes"])
     steps = s["steps_detail"]
     seqs = {st["seq"] for st in steps}  # not the start table's write
     latches = [e for e in backdoor.call("latches", since=before)["latches"] if e["seq"] in seqs]

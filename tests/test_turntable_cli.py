@@ -20,9 +20,13 @@ def test_status_is_read_only(endpoints, capsys):
     can = endpoints["turntable_can"]
     with BackdoorClient(endpoints["backdoor"]) as backdoor:
         before = backdoor.call("drive")["state"]
-        assert main(["turntable", "--can", can["channel"], "--node-id", str(can["node_id"]), "status"]) == 0
+        assert main(["turntable", "--can", can["channel"], "--node-id", str(can["node_id"]), "status", "--json"]) == 0
         assert backdoor.call("drive")["state"] == before, "status changed nothing on the drive"
         assert backdoor.call("drive")["consumer"] is None
+    # CiA 301's identity objects, as the emulated drive answers them (docs/turntable.md)
+    assert json.loads(capsys.readouterr().out)["identity"] == {
+        "device_type": "0x00020192", "vendor_id": "0x00000000", "product_code": "0x00000402",
+        "revision": "0x00010000", "serial": "0x00000001", "name": "rishw emulated CiA 402 drive"}
 
 
 def test_can_status_move_jog(endpoints, capsys):

@@ -89,11 +89,12 @@ def cmd_turntable(args) -> int:
         finally:
             tt.close()
         if args.json:
-            print_json(status.to_json())
+            print_json(status.to_json() | {"identity": tt.identity})
         else:
             print(f"{status.angle_deg:.3f} deg, {status.velocity_deg_s:.3f} deg/s, "
                   f"{'moving' if status.moving else 'stopped'}, {status.state}"
                   + (f", FAULT: {status.fault}" if status.fault else ""))
+            print(f"identity: {tt.identity or 'none given'}")
         return 0
     if args.action == "move":
         _check_number("--to", args.to)

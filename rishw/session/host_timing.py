@@ -55,6 +55,7 @@ class HostTimedSteps(TimedSteps):
         self._procs: list[subprocess.Popen] = []
         self._commands: list[int] = []  # each step process's command pipe
         self._replies = None
+        self.obtained: list[dict] = []  # per step process: its CPU and what of SCHED_FIFO, pinning, mlockall it lacks
 
     def start(self) -> None:
         """Every frame encoded and the step processes started, before the rotation: on a busy host
@@ -128,6 +129,7 @@ class HostTimedSteps(TimedSteps):
                 self.close()
                 raise RisError(f"the step processes did not start within {READY_TIMEOUT_S:g} s"
                                + (f" ({', '.join(ended)})" if ended else ""))
+            self.obtained.append({"cpu": ready["cpu"], "missing": ready["missing"]})
             if ready["missing"]:
                 log.warning("step process without " + ", ".join(ready["missing"]) + "; a busy host may delay "
                             "steps (needs CAP_SYS_NICE / CAP_IPC_LOCK)", cpu=ready["cpu"])

@@ -122,6 +122,7 @@ def connect(sections: dict[str, dict]) -> Instruments:
     except BaseException:
         stack.close()
         raise
-    identities = {"ris": ris.info.to_json() | {"port": ris.url}, "turntable": turntable.name,
+    identities = {"ris": ris.info.to_json() | {"port": ris.url},
+                  "turntable": {"name": turntable.name, "identity": turntable.identity},
                   "powermeter": powermeter.identity}
     return Instruments(ris, keeper, turntable, powermeter, identities, stack)

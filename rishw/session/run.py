@@ -297,6 +297,7 @@ class Run:
         summary = analysis.summarize(self.spec, steps, samples, acq.lost if acq is not None else 0, ended,
                                      {"sample_rate_hz": acq.rate_per_s if acq is not None else None})
         summary["dead_time_ms"] = _dead_time_ms(t_ns, acq.period_s) if acq is not None else None
+        summary["step_processes"] = self._host_steps.obtained if self._host_steps is not None else None
         summary["steps_detail"] = steps
         writer.write_json("summary.json", summary)
         return summary

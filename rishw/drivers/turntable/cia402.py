@@ -27,7 +27,7 @@ import canopen
 
 from rishw import cia402 as p
 from rishw.drivers.turntable.base import PositionSample, Turntable, TurntableError, TurntableFault, TurntableStatus
-from rishw.drivers.turntable.cia402_setup import SetUp
+from rishw.drivers.turntable.cia402_setup import SdoRefused, SetUp
 from rishw.drivers.turntable.cia402_supervision import NMT_OPERATIONAL, Supervision
 from rishw.realtime.can_link import LinkBus
 
@@ -89,6 +89,7 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
         self.enable = enable  # False: read only, by SDO; nothing on the drive is written
         self.reset_fault_at_open = reset_fault
         self.name = f"CiA 402 drive {node_id} on {interface} {channel}"
+        self.identity: dict = {}  # CiA 301's, read at open
         self.network: canopen.Network | None = None
         self.node: canopen.RemoteNode | None = None
         self._sdo_lock = threading.RLock()
@@ -139,7 +140,7 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
                     self.node.sdo.responses = queue.Queue()
                     return fn()
         except canopen.SdoAbortedError as exc:
-            raise TurntableError(f"{self.name}: the drive refused ({exc})") from None
+            raise SdoRefused(f"{self.name}: the drive refused ({exc})") from None
         except (canopen.SdoCommunicationError, can.CanError, OSError) as exc:
             why = f"; the link was lost: {self.lost}" if self.lost else "; check the CAN link"
             raise TurntableError(f"{self.name}: no answer from the drive ({exc}){why}") from None

@@ -24,6 +24,10 @@ from rishw.drivers.turntable.cia402_supervision import HOST_NODE_ID, RxErrors
 from rishw.realtime.can_link import LinkBus
 
 
+class SdoRefused(TurntableError):
+    """The drive answered an SDO with an abort (an object it does not have, a value it refuses)."""
+
+
 class SetUp:
     """open() and close() of a Cia402Turntable."""
 
@@ -52,6 +56,7 @@ class SetUp:
         self.node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s
         self.node.sdo.MAX_RETRIES = 1  # retried by _sdo, after the late answer is flushed
         try:
+            self.identity = self._identify()
             statusword = self._get(p.STATUSWORD)
             self._statusword = statusword
             if self.enable and p.state_of(statusword) in ("FAULT", "FAULT REACTION ACTIVE"):
@@ -70,6 +75,18 @@ class SetUp:
                 raise
             raise TurntableError(f"{self.name}: set-up failed ({type(exc).__name__}: {exc}); check power, "
                                  f"wiring, termination, the bit rate ({self.bitrate}) and the node id") from None
+
+    def _identify(self) -> dict:
+        """What the drive says it is, by CiA 301's objects: device type and vendor-ID (mandatory),
+        product code, revision, serial number (0x1018) and device name (0x1008), where it has them."""
+        identity = {"device_type": f"0x{self._get(p.DEVICE_TYPE):08X}"}
+        for sub, key in ((1, "vendor_id"), (2, "product_code"), (3, "revision"), (4, "serial"), (0, "name")):
+            try:
+                value = self._get(p.IDENTITY, sub) if key != "name" else self._get(p.DEVICE_NAME)
+            except SdoRefused:  # optional objects: a drive without them says so
+                continue
+            identity[key] = value if isinstance(value, str) else f"0x{value:08X}"
+        return identity
 
     def _bring_up(self) -> None:
         node = self.node
