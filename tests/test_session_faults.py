@@ -102,8 +102,9 @@ def test_kill_9_mid_run_the_drive_stops_itself_and_the_run_stays_readable(chambe
     assert out.returncode == 0 and "UNFINISHED" in out.stdout
 
 
-@pytest.mark.parametrize("fault", ["ris_unplugged", "powermeter_dropped", "drive_fault"])
-def test_an_instrument_fault_mid_run_ends_it_with_the_table_stopped(chamber, fault):
+@pytest.mark.parametrize("fault, named", [("ris_unplugged", "RIS controller"), ("powermeter_dropped", "power meter"),
+                                          ("drive_fault", "drive fault during the run"), ("can_silent", "CiA 402 drive")])
+def test_an_instrument_fault_mid_run_ends_it_with_the_table_stopped(chamber, fault, named):
     config, session, backdoor, runs = chamber
     proc = _start(config, session, runs)
     _wait_turning(backdoor, proc)
@@ -111,6 +112,8 @@ def test_an_instrument_fault_mid_run_ends_it_with_the_table_stopped(chamber, fau
         backdoor.call("unplug")
     elif fault == "powermeter_dropped":
         backdoor.call("powermeter_disconnect")
+    elif fault == "can_silent":  # no CAN frame reaches the host for longer than the link is trusted
+        backdoor.call("can_faults", silence_s=1.5)
     else:
         backdoor.call("turntable_fault", reason="injected drive fault")
     _, err = proc.communicate(timeout=60)
@@ -118,19 +121,24 @@ def test_an_instrument_fault_mid_run_ends_it_with_the_table_stopped(chamber, fau
     assert "Traceback" not in err
     assert not backdoor.call("turntable")["moving"]
     run = _the_run(runs)
-    assert run["finished"] and run["summary"]["ended"].startswith("fault: "), run["summary"]["ended"]
+    ended = run["summary"]["ended"]
+    assert run["finished"] and ended.startswith("fault: ") and named in ended, ended
+    assert any(e.get("event") == "run ended" and e.get("ended") == ended for e in run["streams"]["events"])
 
 
-def test_lost_can_frames_mid_run_end_cleanly(chamber):
+def test_a_few_lost_can_frames_mid_run_are_survived(chamber):
+    """20 frames (a tenth of a second of the stream) never reach the host: a gap in the
+    positions, not a fault; the run completes and its switches are still on their angles."""
     config, session, backdoor, runs = chamber
     proc = _start(config, session, runs)
     _wait_turning(backdoor, proc)
     backdoor.call("can_faults", drop_to_host=20)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode in (0, 2), err
-    assert "Traceback" not in err
+    assert proc.returncode == 0, err
     assert not backdoor.call("turntable")["moving"]
-    assert _the_run(runs)["finished"]
+    summary = _the_run(runs)["summary"]
+    assert summary["ended"] == "done" and summary["steps_latched"] == summary["steps"]
+    assert summary["angle_error_deg"]["max"] < 0.1, summary["angle_error_deg"]
 
 
 def _children(pid: int, needle: str) -> list[int]:

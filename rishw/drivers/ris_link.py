@@ -185,11 +185,21 @@ class RisLink:
     def poll_replies(self, seqs) -> dict:
         """Read what has arrived and return the replies to the given seqs (frames another process
         wrote to this port: the step process of host timing); LATCHED reports go to `events`."""
-        self._receive(0.0)
+        self._poll(0.0)
         wanted = set(seqs)
         found = {m.seq: m for m in self._inbox if m.seq in wanted}
         self._inbox = [m for m in self._inbox if m.seq not in wanted]
         return found
+
+    def _poll(self, wait_s: float) -> None:
+        """_receive outside a request: a lost port is an error now, not a reconnection that keeps
+        the caller (a run's step loop) waiting reconnect_s; the next request reopens it."""
+        try:
+            self._receive(wait_s)
+        except (serial.SerialException, OSError) as exc:
+            self.close()
+            raise RisConnectionError(f"RIS controller at {self.url}: the port was lost ({exc}); check the cable "
+                                     f"or the bridge") from None
 
     def port_fd(self) -> int:
         """The port's file descriptor, for a process that writes to it (serial, pty or socket://)."""
@@ -222,7 +232,7 @@ class RisLink:
         """Read what has arrived (waiting up to wait_s for something) and return the LATCHED events."""
         deadline = time.monotonic() + wait_s
         while True:
-            self._receive(max(0.0, deadline - time.monotonic()))
+            self._poll(max(0.0, deadline - time.monotonic()))
             if self.events or time.monotonic() >= deadline:
                 events = list(self.events)
                 self.events.clear()
