@@ -55,6 +55,9 @@ def test_row_by_row_device_timed_against_the_truth(chamber, tmp_path):
     # the clock fit's error: targets p99 50 us and 10 mdeg, met in most runs; the test keeps a
     # margin so an unlucky run of a busy emulator does not fail the suite (docs/session.md)
     assert np.median(latch_error_us) <= 100 and np.percentile(latch_error_us, 99) <= 150, latch_error_us
+    # and the session's own record of each latch (LATCHED, through the clock fit) against the true one
+    reported_us = np.abs(np.array([st["latched_ns"] for st in steps]) - true_ns) / 1e3
+    assert np.percentile(reported_us, 99) <= 150, reported_us
     # angle error: the true turntable angle at the true latch against theta_k
     true_angle = np.array(backdoor.call("angles", times_ns=true_ns.tolist())["angles_deg"])
     angle_error = np.abs(true_angle - np.array([st["angle_deg"] for st in steps]))

@@ -6,8 +6,10 @@
 3. Scheduled latches on the device clock (SCHEDULE at a host instant converted with the clock fit)
    against the host clock, the emulated crystal drifting by 50 ppm, after 20 s of clock history
    and with 20 TIME round trips a second from then on, over --duration seconds
-   (60 by default); side by side with the baseline of host-timed latches (sleep to the deadline,
-   less the frame's wire time, then write WRITE_ROW + latch). Errors are actual latch instants
+   (60 by default), over the controller's socket:// endpoint, as a run uses it (the pty's
+   delivery is a kernel worker that adds ~0.5 ms, which no real link does); side by side with the baseline of host-timed latches, the best a host can do
+   in this process (sleep to 1 ms before the deadline less the frame's wire time and the
+   controller's processing delay, spin the rest, write WRITE_ROW + latch). Errors are actual latch instants
    (the emulator's record on the shared CLOCK_MONOTONIC) minus targets. A timed latch takes effect
    at its device time, as the MCU's timer compare strobes it (PROTOCOL.md), so the device-timed
    error is the clock fit's; how late the emulator's loop got round to it is printed apart.
@@ -53,10 +55,11 @@ def throughput(baud: int, frames: int = 400) -> None:
 
 
 SYNC_FIRST_S = 20.0
+SPIN_S = 0.001  # as the step process: sleep to this much before the write, spin the rest
 
 
 def latch_accuracy(duration_s: float, drift_ppm: float = 50.0, period_s: float = 0.1) -> None:
-    with emulator("--drift-ppm", str(drift_ppm)) as (ep, _), RisController(ep["ris"]) as ris, \
+    with emulator("--drift-ppm", str(drift_ppm)) as (ep, _), RisController(ep["ris_tcp"]) as ris, \
             BackdoorClient(ep["backdoor"]) as backdoor:
         deadline = time.monotonic() + SYNC_FIRST_S  # clock history first: a session must have 20 s of it
         while time.monotonic() < deadline:
@@ -64,7 +67,9 @@ def latch_accuracy(duration_s: float, drift_ppm: float = 50.0, period_s: float =
             time.sleep(period_s)
         rows = [np.zeros(16, dtype=np.uint8), np.ones(16, dtype=np.uint8)]
         frame = fp.encode(fp.WriteRow(row=1, data=fp.pack_row(rows[0], 1), latch=True, seq=0x1234))
-        wire_ns = len(frame) * 10e9 / ris.baudrate  # the baseline writes this much early, to be fair
+        # the baseline writes early by the frame's wire time and the controller's processing, as
+        # host timing does: the best a host can do is the latch, not the write, on the deadline
+        lead_ns = int(len(frame) * 10e9 / ris.baudrate + ep["ris_processing_delay_s"] * 1e9)
         targets_dev, targets_host_timed, requested_us = [], [], []
         start = time.monotonic_ns()
         end = start + int(duration_s * 1e9)
@@ -79,10 +84,11 @@ def latch_accuracy(duration_s: float, drift_ppm: float = 50.0, period_s: float =
                 requested_us.append(int(round(fit.device_us(target))))
                 ris.schedule(requested_us[-1], {0: rows[(i // 2) % 2]})
                 targets_dev.append(target)
-            else:  # baseline: the host sleeps to the deadline less the frame's wire time and writes
-                delay = (target - wire_ns - time.monotonic_ns()) / 1e9
-                if delay > 0:
-                    time.sleep(delay)
+            else:  # baseline: the host sleeps to 1 ms before the write instant, spins the rest, writes
+                write_at = target - lead_ns
+                time.sleep(max(0.0, (write_at - time.monotonic_ns()) / 1e9 - SPIN_S))
+                while time.monotonic_ns() < write_at:
+                    pass
                 ris.write_row(1, rows[(i // 2) % 2], latch=True)
                 targets_host_timed.append(target)
             i += 1
@@ -97,7 +103,7 @@ def latch_accuracy(duration_s: float, drift_ppm: float = 50.0, period_s: float =
         err_host = (np.array(host[:len(targets_host_timed)]) - np.array(targets_host_timed)) / 1e3
         print(f"scheduled latches over {duration_s:g} s, crystal drift {drift_ppm:g} ppm "
               f"(fit: {fit.drift_ppm:+.1f} ppm, mean delay above the floor {fit.delay_us:.1f} us):")
-        for name, err in (("device-timed (SCHEDULE)", err_dev), ("host-timed (baseline)", err_host)):
+        for name, err in (("device-timed (SCHEDULE)", err_dev), ("host-timed (sleep+spin)", err_host)):
             print(f"  {name:24s} n={len(err):4d}  median {np.median(err):+8.1f} us  p99 |err| "
                   f"{np.percentile(np.abs(err), 99):8.1f} us  max |err| {np.abs(err).max():8.1f} us")
         print(f"  the device-timed error is the clock fit's: the emulated timer compare strobed {len(late) - np.count_nonzero(late)}"
