@@ -148,9 +148,8 @@ def _read_json(file: Path):
 
 
 def list_runs(root: Path) -> list[dict]:
-    """Every run under root; one with a damaged summary is listed as such, not the end of the list."""
-    if not Path(root).is_dir():
-        raise RishwError(f"{root}: no such folder; give the folder that holds the runs (rishw runs list DIR; default: runs)")
+    """Every run under root (none if it does not exist yet); one with a damaged summary is listed
+    as such, not the end of the list."""
     out = []
     for path in sorted(Path(root).glob("*/events.jsonl")):
         try:

@@ -277,12 +277,31 @@ def test_bad_session_files_name_the_key_and_nothing_moves(capsys, tmp_path, text
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
 
 
+@pytest.mark.parametrize("plan", ["direct", "direct-tracking", "row-by-row", "flip-budget"])
+def test_a_runs_resolved_session_reads_back_as_it_was(plan):
+    """session.toml (and the daemon's queue) hold what the run used: read back, it is accepted
+    and the same (the keys its plan has none of are left out, not refused)."""
+    import tomllib
+
+    from rishw.session.spec import SessionSpec, from_dict
+
+    spec = SessionSpec(plan=plan, switch_deg=4.0 if plan == "direct" else None, timing="host")
+    assert from_dict(tomllib.loads(spec.to_toml()), "session.toml") == spec
+
+
 def test_a_session_beyond_the_soft_limits_is_refused_once_the_chamber_is_known(capsys, tmp_path):
     session = tmp_path / "far.toml"
     session.write_text("from_deg = 170\nto_deg = 179.5\n")
     assert main(["run", str(session), "--emulated", "--out", str(tmp_path / "runs")]) == 2
     err = capsys.readouterr().err.strip().splitlines()  # the chamber's log lines, then the one error line
     assert "to_deg + postroll_deg = 180.5 deg is outside the turntable's soft limits" in err[-1], err
+
+
+def test_a_daemon_given_both_a_config_and_emulated_says_so_and_leaves_no_socket(capsys, tmp_path):
+    sock = tmp_path / "d.sock"
+    assert "not both" in fails(capsys, "daemon", "--config", "/dev/null", "--emulated", "--socket", str(sock))
+    assert "or --emulated" in fails(capsys, "daemon", "--socket", str(sock))
+    assert not sock.exists()
 
 
 def test_runs_of_a_missing_folder_or_with_a_damaged_summary(capsys, tmp_path):

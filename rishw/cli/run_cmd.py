@@ -138,6 +138,9 @@ def cmd_runs(args) -> int:
     if args.action in ("list", "show") and (args.socket or args.url):
         return _daemon_runs(args)
     if args.action == "list":
+        if not Path(args.root).is_dir():
+            raise RishwError(f"{args.root}: no such folder; give the folder that holds the runs (rishw runs list "
+                             f"DIR; default: runs)")
         return _list_runs(store.list_runs(Path(args.root)), "path", args.json)
     run = store.read_run(Path(args.path))
     if args.action == "show":

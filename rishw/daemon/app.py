@@ -19,7 +19,7 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Streamin
 
 from rishw import store
 from rishw.daemon import queue as q
-from rishw.errors import ConfigError
+from rishw.errors import ConfigError, RishwError
 
 MAX_BODY = 256 * 1024
 STATUS_PAGE = Path(__file__).with_name("status_page.html")
@@ -55,6 +55,10 @@ def make_app(daemon, token: str | None = None) -> FastAPI:
     @app.exception_handler(ConfigError)
     async def session_error(request: Request, exc: ConfigError):
         return _error(422, str(exc))
+
+    @app.exception_handler(RishwError)
+    async def run_error(request: Request, exc: RishwError):  # a damaged run directory: say which file
+        return _error(500, str(exc))
 
     async def body(request: Request) -> dict:
         raw = b""

@@ -234,6 +234,10 @@ def run_daemon(config_path: str | None, emulated: bool, socket_path: str | None,
             raise ConfigError(f"--token-file {token_file}: cannot read it ({exc.strerror})") from None
         if len(token) < 16:
             raise ConfigError(f"--token-file {token_file}: the token must be 16 characters or more")
+    if emulated == bool(config_path):  # before any socket is bound: an error leaves nothing behind
+        raise ConfigError("give --config chamber.toml (its [ris], [turntable] and [powermeter]) or --emulated"
+                          + (", not both (the daemon's emulated chamber writes its own chamber config)" if emulated
+                             else ""))
     listeners = []
     with ExitStack() as stack:
         work = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rishw-daemon-")))
@@ -243,15 +247,10 @@ def run_daemon(config_path: str | None, emulated: bool, socket_path: str | None,
         if listen:
             listeners.append((tcp_listener(listen, allow_remote), token))
         endpoints = None
-        if emulated and config_path:
-            raise ConfigError("give --config chamber.toml or --emulated, not both (the daemon's emulated chamber "
-                              "writes its own chamber config)")
         if emulated:
             chamber_file = work / "chamber.toml"
             endpoints, _ = stack.enter_context(emulator("--chamber-config", str(chamber_file)))
         else:
-            if not config_path:
-                raise ConfigError("give --config chamber.toml (its [ris], [turntable] and [powermeter]) or --emulated")
             chamber_file = Path(config_path).resolve()
             configuration.load(chamber_file)  # a bad config is one line now, not at the first session
         daemon = Daemon(runs_root.resolve(), endpoints, chamber_file, work)

@@ -27,6 +27,7 @@ HORIZON_S = 0.3  # book a step this long before its instant: fresh predictions, 
 MIN_LEAD_S = 0.03  # the soonest a booking can be for (the frame's way there, a retransmission)
 RESCHEDULE_US = 300.0  # a prediction that moved more than this rebooks what is pending
 LOOP_S = 0.002
+T0_SAMPLES = 50  # sync = "time": t0 fixed from a line through at least this many positions (0.5 s at 100 Hz)
 
 
 def soonest_booking_ns() -> int:
@@ -53,12 +54,12 @@ class TimedSteps:
 
     def origin_ns(self, line) -> int:
         """t0 for sync = "time": the predicted crossing of the start angle, refined until the table
-        has passed it and fixed from then on, so every deadline is t0 + t_k from one origin and a
+        has passed it (by a line through T0_SAMPLES positions or more) and fixed from then on, so every deadline is t0 + t_k from one origin and a
         time-synchronised run does not follow the angle."""
         if self.t0_ns is not None:
             return self.t0_ns
         t0 = line.time_at(self.run.spec.from_deg)
-        if t0 <= time.monotonic_ns():
+        if t0 <= time.monotonic_ns() and line.samples >= T0_SAMPLES:
             self.t0_ns = t0
             log.info("time origin fixed: the table crossed the start angle", from_deg=self.run.spec.from_deg)
         return t0

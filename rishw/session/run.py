@@ -163,6 +163,7 @@ class Run:
             self._host_steps.execute(time.monotonic() + span_s + 5.0)
         end = spec.to_deg + spec.postroll_deg
         self.turntable.wait_for(lambda s: s.angle_deg >= end, spec.postroll_deg / spec.speed_deg_s + 5.0)
+        self._switches.write_ready()  # the last steps: on disk before the stop, not only at the end
         self.turntable.stop()
         self.turntable.wait_until_stopped(MOVE_TIMEOUT_S)
         log.info("rotation stopped", angle_deg=round(self.turntable.latest().angle_deg, 4))

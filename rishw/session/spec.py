@@ -20,6 +20,7 @@ from rishw.errors import ConfigError
 SYNCS = ("angle", "time")
 TIMINGS = ("device", "host")
 MIN_MOVE_S, MAX_MOVE_S = 0.001, 3600.0  # what a plan can be built for (rishw.plans)
+PLANS_USING = {"steps": ("row-by-row", "flip-budget"), "flips": ("flip-budget",), "switch_deg": ("direct",)}
 
 
 @dataclass(frozen=True)
@@ -103,10 +104,11 @@ class SessionSpec:
         return plans.build(self.plan, surface, move, steps=self.steps, flips=self.flips, at_deg=self.switch_deg)
 
     def to_json(self) -> dict:
-        return asdict(self)
+        """What the run uses: not the keys its plan has none of (read back, they would be refused)."""
+        return {k: v for k, v in asdict(self).items() if self.plan in PLANS_USING.get(k, (self.plan,))}
 
     def to_toml(self) -> str:
-        return "".join(f"{k} = {_toml_value(v)}\n" for k, v in asdict(self).items() if v is not None)
+        return "".join(f"{k} = {_toml_value(v)}\n" for k, v in self.to_json().items() if v is not None)
 
 
 def _toml_value(value) -> str:
@@ -126,7 +128,8 @@ def from_dict(data: dict, source: str) -> SessionSpec:
     if unknown:
         raise ConfigError(f"{source}: unknown key {unknown[0]!r}; allowed: {', '.join(sorted(known))}")
     plan = data.get("plan", SessionSpec.plan)
-    for key, users in (("steps", ("row-by-row", "flip-budget")), ("flips", ("flip-budget",))):
+    for key in ("steps", "flips"):  # (switch_deg: __post_init__ says why)
+        users = PLANS_USING[key]
         if key in data and plan in plans.NAMES and plan not in users:
             raise ConfigError(f"{source}: {key} = {data[key]!r}: the {plan} plan has none (only "
                               f"{' and '.join(users)}); remove it")

@@ -11,6 +11,7 @@ import numpy as np
 from rishw.session.analysis import angles_at_switches
 
 SWITCH_WINDOW_S = 0.1  # the angle at a switch: a robust line through the positions this close to it
+KEEP_S = 1.0  # positions kept before a latch: its report may come late (a stall), its window must not
 
 
 @dataclass
@@ -79,22 +80,32 @@ class SwitchLog:
     def __init__(self, append) -> None:
         self.append = append  # (stream, record)
         self.lock = threading.Lock()
-        self.recent: deque = deque(maxlen=512)  # position records, ~5 s at the drive's 100 Hz
+        self.recent: deque = deque()  # position records from KEEP_S before the oldest waiting latch (or now)
         self.waiting: deque = deque()  # latched, not yet written (the session's thread only)
         self.written: set[int] = set()
 
     def on_position(self, record: dict) -> None:  # the driver's thread
         with self.lock:
             self.recent.append(record)
+            keep_from = self.waiting[0].latched_ns if self.waiting else record["t_ns"]
+            while self.recent[0]["t_ns"] < keep_from - KEEP_S * 1e9:
+                self.recent.popleft()
 
     def on_latched(self, step: StepRecord) -> None:
-        self.waiting.append(step)
+        with self.lock:
+            self.waiting.append(step)
 
     def write_ready(self) -> None:
+        """The waiting steps whose window the stream now covers, to disk."""
+        window_ns = SWITCH_WINDOW_S * 1e9
         with self.lock:
+            if not self.waiting or not self.recent or self.waiting[0].latched_ns + window_ns >= self.recent[-1]["t_ns"]:
+                return
             position = list(self.recent)
-        while self.waiting and position and self.waiting[0].latched_ns + SWITCH_WINDOW_S * 1e9 < position[-1]["t_ns"]:
-            self._write(self.waiting.popleft(), position)
+        while self.waiting and self.waiting[0].latched_ns + window_ns < position[-1]["t_ns"]:
+            with self.lock:
+                step = self.waiting.popleft()
+            self._write(step, position)
 
     def write_rest(self, steps: list[StepRecord], position: list[dict]) -> None:
         for step in steps:
@@ -105,5 +116,5 @@ class SwitchLog:
     def _write(self, step: StepRecord, position: list[dict]) -> None:
         if step.latched_ns is not None:
             step.angle_at_switch_deg = angles_at_switches([step.latched_ns], position, SWITCH_WINDOW_S)[0]
+        self.written.add(step.index)  # first: a signal between the two must not write it twice
         self.append("steps", step.to_json())
-        self.written.add(step.index)

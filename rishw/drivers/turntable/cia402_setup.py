@@ -79,13 +79,20 @@ class SetUp:
     def _identify(self) -> dict:
         """What the drive says it is, by CiA 301's objects: device type and vendor-ID (mandatory),
         product code, revision, serial number (0x1018) and device name (0x1008), where it has them."""
-        identity = {"device_type": f"0x{self._get(p.DEVICE_TYPE):08X}"}
-        for sub, key in ((1, "vendor_id"), (2, "product_code"), (3, "revision"), (4, "serial"), (0, "name")):
+        identity, missing = {}, []
+        for key, index, sub in (("device_type", p.DEVICE_TYPE, 0), ("vendor_id", p.IDENTITY, 1),
+                                ("product_code", p.IDENTITY, 2), ("revision", p.IDENTITY, 3),
+                                ("serial", p.IDENTITY, 4), ("name", p.DEVICE_NAME, 0)):
             try:
-                value = self._get(p.IDENTITY, sub) if key != "name" else self._get(p.DEVICE_NAME)
-            except SdoRefused:  # optional objects: a drive without them says so
+                value = self._get(index, sub)
+            except SdoRefused:  # an optional object it does not have
+                continue
+            except TurntableError:  # no answer (a gateway that drops it): informational, not a reason to fail
+                missing.append(key)
                 continue
             identity[key] = value if isinstance(value, str) else f"0x{value:08X}"
+        if missing:
+            self.log.warning("turntable drive identity incomplete: no answer", drive=self.name, objects=missing)
         return identity
 
     def _bring_up(self) -> None:
