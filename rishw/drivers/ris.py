@@ -183,7 +183,7 @@ class RisController(RisLink):
         if known is None:
             rows = list(range(table.shape[0]))
         else:
-            timed = {m for rows in self._timed.values() for m in rows}
+            timed = {m for scheduled in self._timed.values() for m in scheduled}
             rows = sorted(timed | {int(m) for m in np.flatnonzero((known != table).any(axis=1))})
         packed = self.packed_rows(table)
         chunks = self.chunks(rows)

@@ -54,8 +54,9 @@ class TimedSteps:
 
     def origin_ns(self, line) -> int:
         """t0 for sync = "time": the predicted crossing of the start angle, refined until the table
-        has passed it (by a line through T0_SAMPLES positions or more) and fixed from then on, so every deadline is t0 + t_k from one origin and a
-        time-synchronised run does not follow the angle."""
+        has passed it (by a line through T0_SAMPLES positions or more) and fixed from then on, so
+        every deadline is t0 + t_k from one origin and a time-synchronised run does not follow
+        the angle."""
         if self.t0_ns is not None:
             return self.t0_ns
         t0 = line.time_at(self.run.spec.from_deg)

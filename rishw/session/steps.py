@@ -88,7 +88,7 @@ class SwitchLog:
         with self.lock:
             self.recent.append(record)
             keep_from = self.waiting[0].latched_ns if self.waiting else record["t_ns"]
-            while self.recent[0]["t_ns"] < keep_from - KEEP_S * 1e9:
+            while self.recent and self.recent[0]["t_ns"] < keep_from - KEEP_S * 1e9:
                 self.recent.popleft()
 
     def on_latched(self, step: StepRecord) -> None:
