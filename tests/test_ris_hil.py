@@ -305,6 +305,21 @@ def test_the_clock_keeper_counts_only_the_history_a_fit_keeps(chamber):
             assert keeper.error is None and 0.3 <= keeper.history_s < 0.8
 
 
+def test_the_clock_fit_wait_says_how_far_it_is_and_ends_in_time(chamber):
+    """A device-timed run waits for the fit's history, saying how far it is (the progress line),
+    and a wait that cannot end in time is one clear error, not an endless wait."""
+    from rishw.drivers.clock_keeper import ClockKeeper
+    from rishw.drivers.ris import RisError
+
+    endpoints, _ = chamber
+    with RisController(endpoints["ris_tcp"]) as ris, ClockKeeper(ris) as keeper:
+        said, t0 = [], time.monotonic()
+        with pytest.raises(RisError, match=r"clock fit has [0-9.]+ s of history after 2 s, 30 s needed .*RIS link"):
+            keeper.wait_ready(30.0, 2.0, on_wait=said.append)
+        assert time.monotonic() - t0 < 3.0, "bounded by its timeout"
+        assert len(said) >= 2 and said == sorted(said), f"about once a second, growing: {said}"
+
+
 def test_a_bridge_link_sends_each_frame_at_once(chamber):
     """Over socket:// the driver turns Nagle's algorithm off (the kernel says so): with it a
     host-timed frame waited for the ACK of the one before, milliseconds late."""
