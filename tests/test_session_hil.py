@@ -91,6 +91,35 @@ def test_row_by_row_device_timed_against_the_truth(chamber, tmp_path):
     assert instruments["powermeter"] and instruments["turntable"]["identity"]["device_type"] == "0x00020192"
 
 
+def test_a_prediction_that_moves_rebooks_what_is_pending(chamber, tmp_path):
+    """A drag from 4 deg on slows the table by 1% (within the angle fit's tolerance): the crossings
+    booked at the old speed come later by up to 3 ms (0.3 s ahead), so what is pending is
+    cancelled and booked again, and the device latches each step once, at its last booking."""
+    inst, backdoor = chamber
+    backdoor.call("turntable_drag", speed_factor=0.99, from_deg=4.0)
+    try:
+        result, latches = _run(chamber, tmp_path, plan="row-by-row")
+    finally:
+        backdoor.call("turntable_drag", speed_factor=1.0)
+    s = result.summary
+    assert s["ended"] == "done" and s["steps_latched"] == 16
+    assert len(latches) == 16, "a cancelled booking never latched"
+    steps = s["steps_detail"]
+    rebooked = [st["index"] for st in steps if st["reschedules"] and st["angle_deg"] > 4.0]
+    assert len(rebooked) >= 3, "the steps past the drag's start were booked again"
+    events = read_run(result.path)["streams"]["events"]
+    assert any(e.get("event") == "steps rebooked: the predicted instants moved" for e in events)
+    true_ns = np.array([e["host_ns"] for e in latches])
+    latch_error_us = np.abs(true_ns - np.array([st["scheduled_ns"] for st in steps])) / 1e3
+    assert np.percentile(latch_error_us, 99) <= 150, latch_error_us  # at the last booking, not the first
+    true_angle = np.array(backdoor.call("angles", times_ns=true_ns.tolist())["angles_deg"])
+    angle_error = np.abs(true_angle - np.array([st["angle_deg"] for st in steps]))
+    # past 6 deg: 13-20 mdeg rebooked (the 1 s angle fit still holds the faster table), 36-42
+    # mdeg booked once (measured 2026-12-18); the median is robust to one late drive sample
+    assert np.median(angle_error[[st["angle_deg"] > 6.0 for st in steps]]) <= 0.03, angle_error
+    assert backdoor.call("state")["queue_len"] == 0 and not backdoor.call("turntable")["moving"]
+
+
 def test_time_synchronised_steps_keep_the_plans_intervals_from_one_origin(chamber, tmp_path):
     """sync = "time": step k at t0 + t_k, t0 the crossing of the start angle, fixed once crossed."""
     result, latches = _run(chamber, tmp_path, plan="row-by-row", sync="time")

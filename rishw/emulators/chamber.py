@@ -6,6 +6,7 @@ instrument listens, in the shape `rishw emulate` prints.
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import tempfile
@@ -272,6 +273,15 @@ class Chamber:
             self.powermeter.meter.external_trigger()
             return {}
 
+        def turntable_drag(speed_factor: float = 1.0, from_deg: float = -math.inf, to_deg: float = math.inf) -> dict:
+            """The table turns at speed_factor of its profile between two true angles (1: no drag)."""
+            if not 0 < float(speed_factor) <= 1:
+                raise ValueError("speed_factor: a drag slows the table, 0 < speed_factor <= 1")
+            axis = self.world.axis
+            with axis.lock:
+                axis.drag = None if float(speed_factor) == 1 else (float(speed_factor), float(from_deg), float(to_deg))
+            return {}
+
         def turntable_fault(reason: str = "injected drive fault", jam: bool = False) -> dict:
             if jam:
                 self.world.axis.jammed = True  # the following error will trip the fault
@@ -281,7 +291,8 @@ class Chamber:
 
         return {"state": state, "latches": latches, "clock": clock, "corrupt": corrupt, "drop_replies": drop_replies,
                 "drop_acks": drop_replies, "busy": busy, "delay": delay, "unplug": unplug, "plug": plug, "reset": reset,
-                "turntable": turntable, "turntable_fault": turntable_fault, "can_faults": can_faults, "drive": drive,
+                "turntable": turntable, "turntable_fault": turntable_fault, "turntable_drag": turntable_drag,
+                "can_faults": can_faults, "drive": drive,
                 "can_unplug": can_unplug, "can_plug": can_plug, "positioner_fault": positioner_fault, "drive_objects": drive_objects,
                 "drive_samples": drive_samples, "angles": angles,
                 "powermeter": powermeter, "powermeter_disconnect": powermeter_disconnect,

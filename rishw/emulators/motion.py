@@ -1,7 +1,8 @@
 """The turntable's mechanics: what a servo axis does with a command, step by step.
 
 Trapezoidal profiles under acceleration, deceleration and speed limits; an encoder of finite
-resolution; a configurable speed ripple (cogging, a belt); soft limits (the controller refuses
+resolution; a configurable speed ripple (cogging, a belt); a drag over a sector of the turn (a
+cable or a bearing the servo does not fully make up for, injected through the backdoor); soft limits (the controller refuses
 to go past) and hard limits (limit switches: the axis stops and faults); a following error
 when the axis cannot keep up with its profile (a jam, injected through the backdoor).
 """
@@ -58,6 +59,7 @@ class Axis:
         self.decel = self.limits.decel_deg_s2
         self.fault: str | None = None
         self.jammed = False
+        self.drag: tuple[float, float, float] | None = None  # (speed factor, from deg, to deg), true angles
         self._profile_pos = 0.0  # where the profile says the axis should be (following error)
         self.soft_min_deg = self.limits.soft_min_deg  # the controller may narrow these (CiA 402 0x607D)
         self.soft_max_deg = self.limits.soft_max_deg
@@ -144,6 +146,8 @@ class Axis:
             v += max(-rate * dt, min(rate * dt, want - v))
             ripple = 1.0 + lim.ripple * math.sin(2 * math.pi * lim.ripple_hz * now_ns / 1e9)
             step = 0.0 if self.jammed else v * ripple * dt
+            if self.drag is not None and self.drag[1] <= self.position <= self.drag[2]:
+                step *= self.drag[0]
             arrived = self.mode == "position" and abs(self.target - self.position) <= abs(step) + 1e-9
             if arrived:
                 step, v = self.target - self.position, 0.0

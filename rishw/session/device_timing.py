@@ -5,8 +5,11 @@ in device ticks, learn what happened from the device's report).
 Each step's instant is predicted from the turntable's position stream (sync = "angle": the
 crossing of theta_k; sync = "time": t0 + t_k, t0 the crossing of the start angle) and booked
 when it comes within HORIZON_S. A booked step whose prediction then moves by more than
-RESCHEDULE_US is booked again (CANCEL_SCHEDULE clears the queue, so every pending step is
-booked again) unless one is due too soon to touch. A step predicted in the past is still
+RESCHEDULE_US is booked again: CANCEL_SCHEDULE clears the queue, so every pending step is
+booked again, at a moment when none is due sooner than REBOOK_LEAD_S (the soonest booking and a
+cancel's round trip). Between two steps 62.5 ms apart that is two thirds of each interval; a
+plan whose steps are closer than REBOOK_LEAD_S never rebooks, and is kept right by booking no
+further ahead than HORIZON_S. A step predicted in the past is still
 booked, as soon as possible, and counted late; when several are (the bookings fell behind),
 they go in one booking, so the run rejoins the plan. LATCHED reports say when each latch ran.
 """
@@ -26,6 +29,7 @@ log = structlog.get_logger("rishw.session")
 HORIZON_S = 0.3  # book a step this long before its instant: fresh predictions, a short queue
 MIN_LEAD_S = 0.03  # the soonest a booking can be for (the frame's way there, a retransmission)
 RESCHEDULE_US = 300.0  # a prediction that moved more than this rebooks what is pending
+REBOOK_LEAD_S = MIN_LEAD_S + 0.01  # and a CANCEL_SCHEDULE's round trip (3.8 ms median at 115200 baud)
 LOOP_S = 0.002
 T0_SAMPLES = 50  # sync = "time": t0 fixed from a line through at least this many positions (0.5 s at 100 Hz)
 
@@ -121,8 +125,8 @@ class DeviceTimedSteps(TimedSteps):
         pending = self._pending()
         # a late step's booked instant is not its prediction by design: not a move
         moved = [s for s in pending if not s.late and abs(s.planned_ns - s.scheduled_ns) > RESCHEDULE_US * 1e3]
-        soonest = min((s.scheduled_ns for s in pending), default=None)
-        if moved and soonest is not None and soonest - now > 2 * MIN_LEAD_S * 1e9:
+        soonest = min((min(s.scheduled_ns, s.planned_ns) for s in pending), default=None)
+        if moved and soonest - now > REBOOK_LEAD_S * 1e9:
             with self.lock:
                 self.ris.cancel_schedule()
                 self._collect_locked()  # a latch reported just before the cancel stays latched
