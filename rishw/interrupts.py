@@ -1,5 +1,8 @@
 """SIGINT, SIGTERM and SIGHUP as one exception in the main thread, so every `with` block that
-holds moving hardware unwinds through its stop; a second signal while stopping is ignored."""
+holds moving hardware unwinds through its stop; a second signal while stopping is ignored, and
+so is a first one that comes while a run is already ending (`stopping()`): an exception there
+would cut short the stop it asks for. An emergency stop among them is remembered
+(`estop_asked()`), so the run's ending can still make its stop a quick stop."""
 
 from __future__ import annotations
 
@@ -24,14 +27,39 @@ class Interrupted(KeyboardInterrupt):
         return 128 + self.signum
 
 
+_state = {"stopping": 0, "estop": False}
+
+
+@contextmanager
+def stopping():
+    """Within the block (the end of a run: its stop, its cancel, its record), no signal raises."""
+    _state["stopping"] += 1
+    try:
+        yield
+    finally:
+        _state["stopping"] -= 1
+
+
+def estop_asked() -> bool:
+    """Whether an emergency stop came, first or while stopping."""
+    return _state["estop"]
+
+
 @contextmanager
 def signals_raise(signals=SIGNALS):
-    """Within the block, the first of `signals` raises Interrupted; later ones only say we are stopping."""
+    """Within the block, the first of `signals` raises Interrupted; later ones, and any while
+    `stopping()`, only say we are stopping."""
     raised = []
+    _state["estop"] = False
 
     def handler(signum, frame):
-        if raised:
-            print(f"{signal.Signals(signum).name} again: still stopping the turntable", file=sys.stderr)
+        _state["estop"] = _state["estop"] or signum == ESTOP
+        if raised or _state["stopping"]:
+            try:
+                print(f"{signal.Signals(signum).name}{' again' if raised else ''}: still stopping the turntable",
+                      file=sys.stderr)
+            except (OSError, ValueError):
+                pass  # a hung-up terminal
             return
         raised.append(signum)
         raise Interrupted(signum)

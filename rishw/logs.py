@@ -17,13 +17,21 @@ _LEVELS = {name: getattr(logging, name.upper()) for name in ("debug", "info", "w
 
 
 class _CurrentStderr:
-    """sys.stderr as it is at each write (tests and daemons swap it), not as it was at set-up."""
+    """sys.stderr as it is at each write (tests and daemons swap it), not as it was at set-up.
+    A console that is gone (a hung-up terminal: EIO, a closed pipe) is not an error: a log line
+    is often written on the way to stopping the turntable, and must never stop the stopping."""
 
     def write(self, text: str) -> int:
-        return sys.stderr.write(text)
+        try:
+            return sys.stderr.write(text)
+        except (OSError, ValueError):
+            return len(text)
 
     def flush(self) -> None:
-        sys.stderr.flush()
+        try:
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            pass
 
 
 def add_sink(fn) -> None:
@@ -36,13 +44,28 @@ def remove_sink(fn) -> None:
         _sinks.remove(fn)
 
 
+def _sink_failed(sink, exc: Exception) -> None:
+    """Said once per sink on the console (the sink is what failed)."""
+    if getattr(sink, "rishw_failed", False):
+        return
+    try:
+        sink.rishw_failed = True
+    except AttributeError:
+        pass
+    _CurrentStderr().write(f"rishw: the run's event log could not be written ({type(exc).__name__}: {exc}); "
+                           f"events from now on may be missing from it\n")
+
+
 def _tee(console_level: int = 0):
     def tee(logger, method, event_dict):
         if _sinks:
             record = {"level": method, **event_dict}
             record.setdefault("timestamp", datetime.now(timezone.utc).isoformat())
             for sink in list(_sinks):
-                sink(record)
+                try:
+                    sink(record)
+                except Exception as exc:  # noqa: BLE001 - a full disk must not stop the stopping
+                    _sink_failed(sink, exc)
         if _LEVELS.get(event_dict.get("level", method), logging.INFO) < console_level:
             raise structlog.DropEvent
         return event_dict

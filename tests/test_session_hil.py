@@ -4,6 +4,8 @@ the true latch instants and the true turntable angle at them."""
 from __future__ import annotations
 
 import json
+import os
+import signal
 import threading
 import time
 
@@ -11,9 +13,10 @@ import numpy as np
 import pytest
 
 from emulator_process import emulator
-from rishw import config
+from rishw import config, logs
 from rishw.emulators.backdoor import BackdoorClient
 from rishw.errors import ConfigError
+from rishw.interrupts import ESTOP, SIGNALS, signals_raise
 from rishw.session import SessionSpec, connect, emulated_sections, run, sections_from_endpoints
 from rishw.session.analysis import samples_from_readings
 from rishw.store import read_run
@@ -118,6 +121,36 @@ def test_a_prediction_that_moves_rebooks_what_is_pending(chamber, tmp_path):
     # mdeg booked once (measured 2026-12-18); the median is robust to one late drive sample
     assert np.median(angle_error[[st["angle_deg"] > 6.0 for st in steps]]) <= 0.03, angle_error
     assert backdoor.call("state")["queue_len"] == 0 and not backdoor.call("turntable")["moving"]
+
+
+def test_signals_while_the_run_ends_do_not_cut_its_ending_short(chamber, tmp_path):
+    """As the run's ending stops the table, an emergency stop comes (the daemon's SIGUSR1), then a
+    Ctrl-C: the stop becomes a quick stop, and the cancel and the record go on; the run reads
+    "done" (before, the Ctrl-C raised in the middle of the ending: no summary, nothing cancelled)."""
+    inst, backdoor = chamber
+    stops_sent = []
+
+    def signal_on(event):
+        if event.get("event") == "turntable stop sent":
+            stops_sent.append(event)
+            if len(stops_sent) == 2:  # the first is the run's own, at its end; the second the ending's
+                os.kill(os.getpid(), ESTOP)
+        elif event.get("event") == "turntable stopped" and "why" in event:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    logs.add_sink(signal_on)
+    try:
+        with signals_raise(SIGNALS + (ESTOP,)):
+            result, latches = _run(chamber, tmp_path, plan="row-by-row")
+    finally:
+        logs.remove_sink(signal_on)
+    assert result.summary["ended"] == "done" and len(latches) == 16
+    events = read_run(result.path)["streams"]["events"]
+    names = [e.get("event") for e in events]
+    assert "turntable quick stop sent: emergency stop" in names and names[-1] == "run ended"
+    assert [e["quick_stop"] for e in events if e.get("event") == "turntable stopped" and "why" in e] == [True]
+    assert backdoor.call("turntable")["last_stop"]["quick"], "the drive's truth: a quick stop"
+    assert not backdoor.call("turntable")["moving"] and backdoor.call("state")["queue_len"] == 0
 
 
 def test_time_synchronised_steps_keep_the_plans_intervals_from_one_origin(chamber, tmp_path):

@@ -45,6 +45,7 @@ class Worker:
         self._pending: int | None = None  # the signal for a run aborted while its process starts
         self._proc_lock = threading.Lock()
         self._table_stopped = threading.Event()  # the run's log says the turntable stopped
+        self._table_stopped_by: dict = {}  # that log line (why, and whether it was a quick stop)
         self.table: dict | None = None  # what the surface shows: the running plan's table at its last latch
         self._closed = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="session-worker", daemon=True)
@@ -89,15 +90,24 @@ class Worker:
         """Stop the turntable at once: quick stop by the run's process, killed if it does not end."""
         t0 = time.monotonic()
         proc = self.proc
+        if proc is None or proc.poll() is not None:  # taken from the queue, its process not (yet, any more) running
+            started = self.abort("emergency stop", ESTOP)
+            return {"session": "ending" if started else None,
+                    "note": "no session process was running the turntable: one still starting gets the emergency "
+                            "stop as it starts" if started else "no session was running: the daemon commands no "
+                            "motion; a turntable moved by another program is stopped there or by the hardware stop"}
         if not self.abort("emergency stop", ESTOP):
             return {"session": None, "note": "no session was running: the daemon commands no motion; a turntable "
                                              "moved by another program is stopped there or by the hardware stop"}
         deadline = t0 + ESTOP_WAIT_S
         while proc.poll() is None and not self._table_stopped.is_set() and time.monotonic() < deadline:
             time.sleep(0.01)
+        stop = self._table_stopped_by
         if proc.poll() is None and not self._table_stopped.is_set():
             proc.kill()
             how = "the run's process killed: the drive's heartbeat consumer stops the table"
+        elif self._table_stopped.is_set() and not stop.get("quick_stop"):
+            how = f"the run's process had already stopped the table ({stop.get('why')}), confirmed by its stream"
         else:
             how = "quick stop by the run's process" + (", confirmed by its stream" if self._table_stopped.is_set()
                                                       else "")
@@ -130,6 +140,7 @@ class Worker:
         with self._proc_lock:
             self._ending, self._pending = None, None
             self._table_stopped.clear()
+            self._table_stopped_by = {}
         return self.queue.take()
 
     def _loop(self) -> None:
@@ -211,7 +222,7 @@ class Worker:
                                          latched_ns=r.get("latched_ns"))
                         if plan is not None and r.get("latched_ns") is not None:
                             self._show_table(self.table["item"], r["index"], plan.steps[r["plan_index"]].table)
-                elif stream == "readings" and new:
+                elif stream == "readings" and any(r["dbm"] for r in new):
                     values = [v for r in new for v in r["dbm"]]
                     self.hub.publish("level", dbm=values[-1], min_dbm=min(values), angle_deg=last_angle)
                 elif stream == "position" and new:
@@ -220,6 +231,7 @@ class Worker:
                 elif stream == "events":
                     for r in new:
                         if r.get("event") == "turntable stopped" and "why" in r:  # the run's own stop, confirmed
+                            self._table_stopped_by = r
                             self._table_stopped.set()
                         if r.get("level") in ("warning", "error", "critical") or r.get("event") in (
                                 "run started", "rotation started", "run ended"):

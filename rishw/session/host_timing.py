@@ -37,8 +37,8 @@ def step_cpus(settings: dict) -> list[int]:
     cpus = settings.get("step_cpus")
     if cpus is None:
         return allowed[-2:]
-    if (not isinstance(cpus, list) or not cpus or len(set(cpus)) != len(cpus)
-            or any(isinstance(c, bool) or c not in allowed for c in cpus)):
+    if (not isinstance(cpus, list) or not cpus or not all(type(c) is int for c in cpus)
+            or len(set(cpus)) != len(cpus) or any(c not in allowed for c in cpus)):
         raise ConfigError(f"[ris] step_cpus = {cpus!r}: give a list of distinct CPUs this process may run on "
                           f"(of {allowed}); nothing moved")
     return cpus

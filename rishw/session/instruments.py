@@ -55,11 +55,12 @@ def to_toml(sections: dict[str, dict]) -> str:
                      for name, values in sections.items())
 
 
-def _number(settings: dict, key: str, where: str, lo: float = 0.0):
+def _number(settings: dict, key: str, where: str, lo: float = 0.0, whole: bool = False):
     value = settings.get(key)
-    if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
+    kinds = (int,) if whole else (int, float)
+    if value is not None and (isinstance(value, bool) or not isinstance(value, kinds)
                               or not math.isfinite(value) or value < lo):
-        raise ConfigError(f"{where} {key} = {value!r}: must be a finite number >= {lo:g}")
+        raise ConfigError(f"{where} {key} = {value!r}: must be a {'whole' if whole else 'finite'} number >= {lo:g}")
     return value
 
 
@@ -67,7 +68,9 @@ def make_ris(settings: dict, port: str | None = None, baud: int | None = None) -
     url = port or settings.get("port")
     if not url:
         raise ConfigError("no RIS controller: give --port URL (a device path, a pty, socket://HOST:PORT) or [ris] port")
-    for key in ("baud", "retries", "reconnect_s", "timeout_s", "processing_delay_s"):
+    for key in ("baud", "retries"):
+        _number(settings, key, "[ris]", whole=True)
+    for key in ("reconnect_s", "timeout_s", "processing_delay_s"):
         _number(settings, key, "[ris]")
     kwargs = {k: settings[k] for k in ("retries", "reconnect_s", "timeout_s") if k in settings}
     return RisController(url, baud or settings.get("baud", 115200), **kwargs)

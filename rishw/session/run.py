@@ -5,8 +5,10 @@ queue), the clock fit long enough, the start table written and verified, the tur
 pre-roll angle. kickoff: the power meter acquiring, the turntable turning. complete: every
 step switched at its instant (device timing: rishw.session.device_timing), the rotation past
 the end, the turntable stopped, the final table verified. Whatever ends the run (done, a fault,
-an abort, a signal, an exception), `finally` stops the turntable, cancels pending timed
-latches, writes what was recorded and the summary, and the event log says why it ended.
+an abort, a signal, an exception), `finally` stops the turntable and, beside the stop, ends
+the steps (the step processes, the pending timed latches cancelled), writes what was recorded
+and the summary, and the event log says why it ended. A signal then does not cut it short; an
+emergency stop then makes the stop a quick stop.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import numpy as np
 import structlog
 
 import firmware_protocol as fp
-from rishw import logs
+from rishw import interrupts, logs
 from rishw.drivers.powermeter import PowerMeterError
 from rishw.drivers.turntable.base import TurntableError, TurntableFault
 from rishw.errors import ConfigError, RishwError
@@ -41,6 +43,7 @@ log = structlog.get_logger("rishw.session")
 
 MOVE_TIMEOUT_S = 120.0
 STALL_S = 1.0  # below half the run's speed this long after the start: the table stopped turning
+END_STEPS_S = 10.0  # the step processes killed, CANCEL_SCHEDULE through the RIS link's retries
 BURST = 100  # readings per FETC?: 50 ms at a 0.5 ms aperture
 
 
@@ -239,20 +242,40 @@ class Run:
 
     # ------------------------------------------------------------------ the end, on every path
     def _finish(self, ended: str, moved: bool, listener, sink) -> RunResult:
-        inst = self.inst
-        if moved:
-            stopped = self._emergency_stop() if ended == "emergency stop" else self.turntable.stop_safely()
-            log.info("turntable stopped" if stopped else "turntable stop NOT confirmed: check it", why=ended)
-        self.turntable.remove_listener(listener)
-        if self._host_steps is not None:
-            self._host_steps.close()
+        with interrupts.stopping():  # a signal now must not cut short the stop it asks for
+            # the steps end beside the stop, not after it (a stop takes up to 3 s to confirm)
+            ender = threading.Thread(target=self._end_steps, name="end of the steps", daemon=True)
+            ender.start()
+            if moved:
+                quick = ended == "emergency stop"
+                stopped = self._emergency_stop() if quick else self.turntable.stop_safely()
+                if not quick and interrupts.estop_asked():  # it came while the run was already ending
+                    quick, stopped = True, self._emergency_stop()
+                log.info("turntable stopped" if stopped else "turntable stop NOT confirmed: check it", why=ended,
+                         quick_stop=quick)
+            self.turntable.remove_listener(listener)
+            ender.join(END_STEPS_S)
+            if ender.is_alive():
+                log.error(f"the steps not ended within {END_STEPS_S:g} s (step processes, pending timed latches); "
+                          "check the RIS controller")
+            return self._record(ended, sink)
+
+    def _end_steps(self) -> None:
+        """The step processes ended and the timed latches still booked cancelled."""
         try:
+            if self._host_steps is not None:
+                self._host_steps.close()
             if self._can_book():  # a controller without the queue has nothing pending
-                with inst.keeper.port_lock:
-                    inst.ris.cancel_schedule()
-        except RishwError as exc:
+                with self.inst.keeper.port_lock:
+                    self.inst.ris.cancel_schedule()
+        except Exception as exc:  # noqa: BLE001 - said in the run's log, whatever it is
             log.error("pending timed latches not cancelled", error=str(exc))
+
+    def _record(self, ended: str, sink) -> RunResult:
+        had_error = self._acq_error
         self._stop_acquisition()
+        if self._acq_error is not None and self._acq_error is not had_error:
+            log.error("acquisition not ended", error=str(self._acq_error))
         try:
             summary = self._write_results(ended)
         finally:

@@ -188,12 +188,13 @@ class Turntable(ABC):
             self.stop()
             return True
         except Exception as err:  # noqa: BLE001 - a failed stop must not hide why we are stopping
-            self.log.error("turntable stop failed, trying quick stop", drive=self.name, error=str(err))
-            try:
+            try:  # first, then the log line (a console nobody reads can block it)
                 self.quick_stop()
             except Exception as err2:  # noqa: BLE001
                 self.log.critical("turntable could not be stopped: stop it by hand", drive=self.name,
-                                  error=str(err2), protection=self.protection)
+                                  error=str(err2), stop_error=str(err), protection=self.protection)
+                return False
+            self.log.error("turntable stop failed; quick stop sent", drive=self.name, error=str(err))
             return False
 
     #: what stops the table if this host dies; docs/turntable.md says the same

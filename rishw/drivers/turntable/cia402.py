@@ -107,6 +107,7 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
         self._heartbeat_on = False
         self._sync_on = False
         self._stream_ns = 0  # the newest position's arrival, or the start of SYNC
+        self._status_ns = 0  # the same for the statusword and velocity (TPDO2): faults are seen there
         self.lost: str | None = None
         self.lost_ns = 0
         self.dropped_samples = 0  # TPDOs that answer no SYNC we know of
@@ -297,7 +298,7 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
             if not self._heartbeat_on:
                 raise TurntableError(f"{self.name}: the drive is still not heard ({self.lost}); check the link")
             self.log.warning("turntable link loss cleared by reset_fault", drive=self.name, was=self.lost)
-            self._stream_ns = time.monotonic_ns()  # the stream is judged afresh from here
+            self._stream_ns = self._status_ns = time.monotonic_ns()  # the stream is judged afresh from here
             self._tell("rearm")
             self.lost = None
             if self._drive_nmt != NMT_OPERATIONAL:

@@ -154,7 +154,7 @@ class SetUp:
                 rpdo.enabled = False
             node.pdo.save()
             node.nmt.state = "OPERATIONAL"
-            self._stream_ns = time.monotonic_ns()
+            self._stream_ns = self._status_ns = time.monotonic_ns()
             self._sync_on = True
             self._tell("sync", True, node.tpdo[1].cob_id)
         if node.tpdo[2].wait_for_reception(1.0) is None:

@@ -92,13 +92,17 @@ class Supervision:
                 self._heard_again()
 
     def _stream_stopped(self, now: int) -> bool:
-        """No position processed for stale_after_s while SYNC is on: the drive, the bus or our
-        receive thread is gone, and the link is lost."""
-        age_s = (now - self._stream_ns) / 1e9
-        if not (self._sync_on and age_s > self.stale_after_s):
+        """No position, or no statusword and velocity (where a fault shows), processed for
+        stale_after_s while SYNC is on: the drive, the bus or our receive thread is gone, and
+        the link is lost."""
+        if not self._sync_on:
             return False
-        self._link_lost(f"no position from the drive for {age_s * 1000:.0f} ms")
-        return True
+        for what, seen in (("position", self._stream_ns), ("statusword and velocity (TPDO2)", self._status_ns)):
+            age_s = (now - seen) / 1e9
+            if age_s > self.stale_after_s:
+                self._link_lost(f"no {what} from the drive for {age_s * 1000:.0f} ms")
+                return True
+        return False
 
     def _heard_again(self) -> None:
         self._heartbeat_on = True
@@ -229,6 +233,7 @@ class Supervision:
     def _on_status(self, pdo_map) -> None:
         if not self._rx_priority:  # python-can's receive thread: the drive's heartbeat and the stream
             self._rx_priority = raise_thread_priority(why="CAN receive")
+        self._status_ns = round(pdo_map.timestamp * 1e9) if self._link else time.monotonic_ns()
         self._statusword = pdo_map[p.STATUSWORD].raw
         self._velocity = pdo_map[p.VELOCITY_ACTUAL].raw / self.counts_per_deg
         self._still = self._still + 1 if abs(self._velocity) < self.standstill_deg_s else 0

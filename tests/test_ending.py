@@ -1,0 +1,106 @@
+"""What the end of a command or a run stands on, without an instrument: a log line that cannot
+be written, a signal while stopping, an emergency stop with no session process, and settings
+that would have failed only when used."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import time
+
+import pytest
+import structlog
+
+from rishw import logs
+from rishw.daemon.events import EventHub
+from rishw.daemon.queue import Item, SessionQueue
+from rishw.daemon.worker import Worker
+from rishw.drivers.turntable.cia402 import Cia402Turntable
+from rishw.errors import ConfigError
+from rishw.interrupts import ESTOP, Interrupted, estop_asked, signals_raise, stopping
+from rishw.session import SessionSpec
+from rishw.session.host_timing import step_cpus
+from rishw.session.instruments import make_ris
+
+
+class _HungUp:
+    """A terminal after its hang-up: every write fails with EIO."""
+
+    def write(self, text):
+        raise OSError(5, "Input/output error")
+
+    def flush(self):
+        raise OSError(5, "Input/output error")
+
+
+def test_a_console_that_is_gone_or_a_full_disk_never_raises_from_a_log_line(monkeypatch, capsys):
+    logs.configure()
+    log = structlog.get_logger("test")
+    written = []
+
+    def full_disk(record):
+        raise OSError(28, "No space left on device")
+
+    logs.add_sink(full_disk)
+    logs.add_sink(written.append)
+    try:
+        log.info("turntable stop sent")  # a sink that fails: said once, the others still fed
+        log.info("turntable stopped")
+        monkeypatch.setattr(sys, "stderr", _HungUp())
+        log.error("turntable stop failed; quick stop sent")
+    finally:
+        logs.remove_sink(full_disk)
+        logs.remove_sink(written.append)
+    assert [r["event"] for r in written] == ["turntable stop sent", "turntable stopped",
+                                             "turntable stop failed; quick stop sent"]
+    monkeypatch.undo()
+    assert capsys.readouterr().err.count("the run's event log could not be written (OSError") == 1
+
+
+def test_a_signal_while_stopping_does_not_raise_and_an_emergency_stop_is_remembered():
+    with signals_raise(signals=(signal.SIGINT, ESTOP)):
+        assert not estop_asked()
+        with stopping():
+            os.kill(os.getpid(), ESTOP)
+            os.kill(os.getpid(), signal.SIGINT)
+        assert estop_asked()
+        with pytest.raises(Interrupted):  # not stopping: the first signal raises, as before
+            os.kill(os.getpid(), signal.SIGINT)  # the handler runs at the next bytecode, here
+            pytest.fail("not raised")
+
+
+def test_an_emergency_stop_while_a_session_starts_has_no_process_to_signal(tmp_path):
+    queue = SessionQueue()
+    worker = Worker(queue, EventHub(), None, tmp_path / "chamber.toml", tmp_path, tmp_path)
+    assert worker.estop()["session"] is None, "nothing queued or running"
+    queue.running = Item("1", SessionSpec(name="t"))  # taken from the queue, its process not started
+    answer = worker.estop()
+    assert answer["session"] == "ending" and "gets the emergency stop as it starts" in answer["note"]
+    assert worker._pending == ESTOP
+
+
+@pytest.mark.parametrize("cpus", [[2.0], [[1]], ["0"], [True]])
+def test_step_cpus_that_are_not_whole_cpu_numbers_are_refused(cpus):
+    with pytest.raises(ConfigError, match=r"^\[ris\] step_cpus = .*: give a list of distinct CPUs"):
+        step_cpus({"step_cpus": cpus})
+
+
+@pytest.mark.parametrize("key, value", [("retries", 2.5), ("baud", 115200.0)])
+def test_whole_number_ris_settings_are_refused_as_fractions(key, value):
+    with pytest.raises(ConfigError, match=rf"^\[ris\] {key} = {value!r}: must be a whole number"):
+        make_ris({"port": "socket://127.0.0.1:9", key: value})
+
+
+def test_a_drive_whose_status_stream_stops_is_a_lost_link_though_positions_come():
+    """The statusword and velocity (TPDO2) carry the drive's faults: positions alone are not a
+    live drive."""
+    tt = Cia402Turntable("unused")
+    lost = []
+    tt._link_lost = lost.append
+    now = time.monotonic_ns()
+    tt._sync_on, tt._stream_ns, tt._status_ns = True, now, now
+    assert not tt._stream_stopped(now + 100_000_000)
+    tt._stream_ns = now + 900_000_000  # positions keep coming, the status stopped at `now`
+    assert tt._stream_stopped(now + 1_000_000_000)
+    assert lost == ["no statusword and velocity (TPDO2) from the drive for 1000 ms"]
