@@ -19,6 +19,7 @@ import pytest
 from emulator_process import emulator
 from rishw.client import Client, DaemonError
 from rishw.emulators.backdoor import BackdoorClient
+from rishw.store import read_run
 
 from daemon_process import SESSION, ready, run_daemon, start_daemon, stop, turning
 
@@ -79,6 +80,27 @@ def test_abort_and_emergency_stop_mid_run_stop_the_table(daemon, how):
     run = client.run(Path(done["run"]).name)
     assert run["finished"], "the run's files are complete"
     assert stopped_s < 30
+
+
+def test_an_emergency_stop_after_an_abort_says_what_stopped_the_table(daemon):
+    """The run is already stopping (abort): its stop becomes a quick stop, or, if it was
+    confirmed before the e-stop came, the answer says so; never a quick stop that was not sent."""
+    client, backdoor, _, _ = daemon
+    item = client.submit(session=SESSION | {"to_deg": 60.0})
+    client.start()
+    turning(client, backdoor)
+    client.abort()
+    answer = client.estop()
+    done = client.wait(item["id"], timeout_s=60)
+    assert not backdoor.call("turntable")["moving"]
+    assert done["ended"].startswith(("aborted", "emergency stop")), done
+    run = read_run(Path(done["run"]))
+    assert run["finished"], "the run's files are complete"
+    (stop,) = [e for e in run["streams"]["events"] if e.get("event") == "turntable stopped" and "why" in e]
+    if stop["quick_stop"]:
+        assert answer["how"].startswith("quick stop by the run's process"), answer
+    else:
+        assert "had already stopped the table (SIGINT)" in answer["how"], answer
 
 
 def test_bad_submissions_get_one_clear_4xx_and_nothing_is_queued(daemon):
