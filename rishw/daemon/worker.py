@@ -90,15 +90,12 @@ class Worker:
         """Stop the turntable at once: quick stop by the run's process, killed if it does not end."""
         t0 = time.monotonic()
         proc = self.proc
-        if proc is None or proc.poll() is not None:  # taken from the queue, its process not (yet, any more) running
-            started = self.abort("emergency stop", ESTOP)
-            return {"session": "ending" if started else None,
-                    "note": "no session process was running the turntable: one still starting gets the emergency "
-                            "stop as it starts" if started else "no session was running: the daemon commands no "
-                            "motion; a turntable moved by another program is stopped there or by the hardware stop"}
         if not self.abort("emergency stop", ESTOP):
             return {"session": None, "note": "no session was running: the daemon commands no motion; a turntable "
                                              "moved by another program is stopped there or by the hardware stop"}
+        if proc is None or proc.poll() is not None:  # taken from the queue, its process not (yet, any more) running
+            return {"session": "ending", "note": "no session process was running the turntable: one still "
+                                                 "starting gets the emergency stop as it starts"}
         deadline = t0 + ESTOP_WAIT_S
         while proc.poll() is None and not self._table_stopped.is_set() and time.monotonic() < deadline:
             time.sleep(0.01)

@@ -1,10 +1,11 @@
 """The turntable's mechanics: what a servo axis does with a command, step by step.
 
 Trapezoidal profiles under acceleration, deceleration and speed limits; an encoder of finite
-resolution; a configurable speed ripple (cogging, a belt); a drag over a sector of the turn (a
-cable or a bearing the servo does not fully make up for, injected through the backdoor); soft limits (the controller refuses
+resolution; a configurable speed ripple (cogging, a belt); soft limits (the controller refuses
 to go past) and hard limits (limit switches: the axis stops and faults); a following error
-when the axis cannot keep up with its profile (a jam, injected through the backdoor).
+when the axis cannot keep up with its profile (a jam, injected through the backdoor); a drag
+over a sector of the turn (a cable or a bearing the servo does not fully make up for, also
+injected through the backdoor).
 """
 
 from __future__ import annotations

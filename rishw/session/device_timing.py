@@ -9,9 +9,9 @@ RESCHEDULE_US is booked again: CANCEL_SCHEDULE clears the queue, so every pendin
 booked again, at a moment when none is due sooner than REBOOK_LEAD_S (the soonest booking and a
 cancel's round trip). Between two steps 62.5 ms apart that is two thirds of each interval; a
 plan whose steps are closer than REBOOK_LEAD_S never rebooks, and is kept right by booking no
-further ahead than HORIZON_S. A step predicted in the past is still
-booked, as soon as possible, and counted late; when several are (the bookings fell behind),
-they go in one booking, so the run rejoins the plan. LATCHED reports say when each latch ran.
+further ahead than HORIZON_S. A step predicted in the past is still booked, as soon as
+possible, and counted late; when several are (the bookings fell behind), they go in one
+booking, so the run rejoins the plan. LATCHED reports say when each latch ran.
 """
 
 from __future__ import annotations
