@@ -62,8 +62,8 @@ def _read_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"config file {path}: not found; give an existing TOML file to --config") from None
     except OSError as exc:
         raise ConfigError(f"config file {path}: cannot be read ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"config file {path}: is not valid TOML ({exc})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, RecursionError) as exc:
+        raise ConfigError(f"config file {path}: is not valid TOML ({exc or 'nested too deep'})") from None
 
 
 def build(cls: Callable, values: dict[str, Any], sources: dict[str, str]):

@@ -21,8 +21,11 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+import structlog
 
 from rishw.errors import ConfigError, RishwError, os_error_text
+
+log = structlog.get_logger("rishw.store")
 
 STREAMS = ("events", "steps", "samples", "position", "readings")
 FLUSH_S = 0.25
@@ -92,8 +95,16 @@ class RunWriter:
                     fh.flush()
 
     def _flush_often(self) -> None:
+        failing = False
         while not self._closed.wait(FLUSH_S):
-            self.flush()
+            try:
+                self.flush()
+                failing = False
+            except OSError as exc:  # a full disk, a lost network share: said once, tried again
+                if not failing:
+                    log.error("run files cannot be written; the run goes on and they are flushed again",
+                              run=str(self.path), error=os_error_text(exc))
+                failing = True
 
     def close(self) -> None:
         self.flush()

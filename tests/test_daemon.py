@@ -110,6 +110,8 @@ def test_bad_submissions_get_one_clear_4xx_and_nothing_is_queued(daemon):
              ({"session": SESSION | {"plan": "zigzag"}}, 422, "plan"),
              ({"session": SESSION | {"to_deg": 5000.0}}, 422, "to_deg"),
              ({"toml": "plan = "}, 422, "not valid TOML"),
+             ({"toml": "a = " + "[" * 100_000}, 422, "nested too deep"),
+             ({"session": SESSION | {"name": "a\nb"}}, 422, "printable characters"),
              ({"preset": "paper-direct", "toml": "x"}, 422, "exactly one")]
     for body, status, text in cases:
         with pytest.raises(DaemonError) as err:
@@ -117,11 +119,27 @@ def test_bad_submissions_get_one_clear_4xx_and_nothing_is_queued(daemon):
         assert err.value.status == status and text in str(err.value), (body, str(err.value))
     r = client.http.post("/queue", content=b"{not json", headers={"content-type": "application/json"})
     assert r.status_code == 400 and "JSON" in r.json()["error"]
+    for nested in (b"[" * 100_000, b'{"session": {"steps": ' + b"9" * 5000 + b"}}"):  # too deep; too long
+        r = client.http.post("/queue", content=nested, headers={"content-type": "application/json"})
+        assert r.status_code == 400 and "JSON" in r.json()["error"]
     r = client.http.post("/queue", content=b" " * (300 * 1024), headers={"content-type": "application/json"})
     assert r.status_code == 413
     assert client.http.get("/runs/..%2F..%2Fetc").status_code == 404
     assert client.http.get("/openapi.json").json()["info"]["title"] == "rishw daemon"
     assert client.queue()["items"] == []
+
+
+def test_the_listeners_refuse_a_file_that_is_not_a_socket_and_ports_out_of_range(tmp_path):
+    from rishw.daemon.service import tcp_listener, unix_listener
+    from rishw.errors import ConfigError
+    precious = tmp_path / "chamber.toml"
+    precious.write_text("[ris]\n")
+    with pytest.raises(ConfigError, match="not a socket is there; give another path"):
+        unix_listener(str(precious))
+    assert precious.read_text() == "[ris]\n", "never deleted"
+    for port in ("0", "99999", "-1"):
+        with pytest.raises(ConfigError, match="give ADDRESS:PORT"):
+            tcp_listener(f"127.0.0.1:{port}", allow_remote=False)
 
 
 def test_the_soft_limits_are_checked_at_submission(daemon):

@@ -1,6 +1,6 @@
-"""What the end of a command or a run stands on, without an instrument: a log line that cannot
-be written, a signal while stopping, an emergency stop with no session process, and settings
-that would have failed only when used."""
+"""What the end of a command or a run stands on, without an instrument: a log line or a run
+file that cannot be written, a signal while stopping, an emergency stop with no session
+process, and settings that would have failed only when used."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import time
 
 import pytest
 import structlog
+import structlog.testing
 
 from rishw import logs
 from rishw.daemon.events import EventHub
@@ -22,6 +23,7 @@ from rishw.interrupts import ESTOP, Interrupted, estop_asked, signals_raise, sto
 from rishw.session import SessionSpec
 from rishw.session.host_timing import step_cpus
 from rishw.session.instruments import make_ris
+from rishw.store import RunWriter
 
 
 class _HungUp:
@@ -104,3 +106,38 @@ def test_a_drive_whose_status_stream_stops_is_a_lost_link_though_positions_come(
     tt._stream_ns = now + 900_000_000  # positions keep coming, the status stopped at `now`
     assert tt._stream_stopped(now + 1_000_000_000)
     assert lost == ["no statusword and velocity (TPDO2) from the drive for 1000 ms"]
+
+
+class _FullDisk:
+    """A run file on a disk that is full for its first three flushes."""
+
+    def __init__(self, fh) -> None:
+        self.fh, self.flushes, self.closed = fh, 0, False
+
+    def write(self, text):
+        return self.fh.write(text)
+
+    def flush(self):
+        self.flushes += 1
+        if self.flushes <= 3:
+            raise OSError(28, "No space left on device")
+        self.fh.flush()
+
+    def close(self):
+        self.closed = True
+        self.fh.close()
+
+
+def test_run_files_that_cannot_be_flushed_are_said_once_and_flushed_again(tmp_path):
+    with structlog.testing.capture_logs() as logged:
+        writer = RunWriter(tmp_path, "t")
+        disk = writer._files["events"] = _FullDisk(writer._files["events"])
+        writer.append("events", {"event": "kept"})
+        deadline = time.monotonic() + 10
+        while disk.flushes < 5:
+            assert time.monotonic() < deadline and writer._flusher.is_alive(), "the flusher died"
+            time.sleep(0.05)
+        assert (writer.path / "events.jsonl").read_text() == '{"event": "kept"}\n'
+        writer.close()
+    said = [e for e in logged if e["event"].startswith("run files cannot be written")]
+    assert len(said) == 1 and "No space left on device" in said[0]["error"]

@@ -70,8 +70,8 @@ def make_app(daemon, token: str | None = None) -> FastAPI:
             return {}
         try:
             data = json.loads(raw)
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            raise ApiError(400, "the request body must be JSON") from None
+        except (ValueError, RecursionError):  # not JSON, not UTF-8, nested too deep, an integer too long
+            raise ApiError(400, "the request body must be JSON (nested at most a few hundred deep)") from None
         if not isinstance(data, dict):
             raise ApiError(400, "the request body must be a JSON object")
         return data

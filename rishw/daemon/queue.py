@@ -55,6 +55,8 @@ def spec_of(body: dict) -> session_spec.SessionSpec:
             data = tomllib.loads(value)
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"session TOML: not valid TOML ({exc})") from None
+        except RecursionError:
+            raise ConfigError("session TOML: nested too deep") from None
         return session_spec.from_dict(data, "session")
     if not isinstance(value, dict):
         raise ConfigError('"session" must be a JSON object of session keys')
@@ -110,10 +112,11 @@ class SessionQueue:
             self._touch()
             return n
 
-    def take(self) -> Item | None:
-        """The next item, now running (None: the queue is empty)."""
+    def take(self, when=lambda: True) -> Item | None:
+        """The next item, now running (None: the queue is empty, or `when()`, asked under the
+        queue's lock, is false)."""
         with self.lock:
-            if not self.items:
+            if not self.items or not when():
                 return None
             self.running = self.items.pop(0)
             self.running.started = time.time()

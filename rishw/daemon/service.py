@@ -16,6 +16,7 @@ import ipaddress
 import os
 import signal
 import socket
+import stat
 import tempfile
 import time
 from contextlib import ExitStack
@@ -106,6 +107,8 @@ class Daemon:
 
 def unix_listener(path: str) -> socket.socket:
     path = os.path.abspath(path)
+    if os.path.lexists(path) and not stat.S_ISSOCK(os.lstat(path).st_mode):
+        raise ConfigError(f"--socket {path}: a file that is not a socket is there; give another path")
     if os.path.exists(path):
         probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
@@ -134,6 +137,8 @@ def tcp_listener(listen: str, allow_remote: bool) -> socket.socket:
     try:
         address = ipaddress.ip_address(host.strip("[]"))
         port_number = int(port)
+        if not 1 <= port_number <= 65535:
+            raise ValueError(port)
     except ValueError:
         raise ConfigError(f"--listen {listen!r}: give ADDRESS:PORT, e.g. 127.0.0.1:8765") from None
     if not address.is_loopback and not allow_remote:

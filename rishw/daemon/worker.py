@@ -17,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 import structlog
@@ -25,7 +26,9 @@ from rishw import config as configuration
 from rishw.daemon.events import EventHub
 from rishw.daemon.instruments import InstrumentMonitor
 from rishw.daemon.queue import Item, SessionQueue
+from rishw.errors import RishwError
 from rishw.interrupts import ESTOP
+from rishw.session.run import UNCONFIRMED
 
 log = structlog.get_logger("rishw.daemon")
 
@@ -99,15 +102,20 @@ class Worker:
         deadline = t0 + ESTOP_WAIT_S
         while proc.poll() is None and not self._table_stopped.is_set() and time.monotonic() < deadline:
             time.sleep(0.01)
+        if proc.poll() is not None:
+            self._table_stopped.wait(4 * FOLLOW_S)  # the follower's last pass over the run's log
         stop = self._table_stopped_by
         if proc.poll() is None and not self._table_stopped.is_set():
             proc.kill()
             how = "the run's process killed: the drive's heartbeat consumer stops the table"
-        elif self._table_stopped.is_set() and not stop.get("quick_stop"):
+        elif not self._table_stopped.is_set():
+            how = "the run's process ended with no stop confirmed in its log: check the turntable"
+        elif stop.get("event") == UNCONFIRMED:
+            how = "the run's process could not confirm its stop: check the turntable"
+        elif not stop.get("quick_stop"):
             how = f"the run's process had already stopped the table ({stop.get('why')}), confirmed by its stream"
         else:
-            how = "quick stop by the run's process" + (", confirmed by its stream" if self._table_stopped.is_set()
-                                                      else "")
+            how = "quick stop by the run's process, confirmed by its stream"
         log.critical("emergency stop", how=how, elapsed_s=round(time.monotonic() - t0, 3))
         return {"session": "ended", "how": how, "elapsed_s": time.monotonic() - t0}
 
@@ -134,11 +142,13 @@ class Worker:
             self.stop_queue(f"instruments missing ({why}); the next session waits")
             log.error("session not started: instruments missing", missing=missing)
             return None
-        with self._proc_lock:
-            self._ending, self._pending = None, None
-            self._table_stopped.clear()
-            self._table_stopped_by = {}
-        return self.queue.take()
+        with self._proc_lock:  # an abort or a queue stop comes before the take (nothing starts) or after it
+            item = self.queue.take(when=lambda: self.running_queue and not self._closed.is_set())
+            if item is not None:
+                self._ending, self._pending = None, None
+                self._table_stopped.clear()
+                self._table_stopped_by = {}
+            return item
 
     def _loop(self) -> None:
         while not self._closed.is_set():
@@ -158,7 +168,15 @@ class Worker:
                     self.stop_queue(f"{item.id} ended: {ended}")
 
     def _run(self, item: Item) -> tuple[str, str | None]:
-        self.monitor.pause()
+        try:
+            if not self.monitor.pause():
+                raise RishwError("an instrument probe still holds the instruments after 15 s; the session did "
+                                 "not start (check the chamber config's timeouts)")
+            return self._run_process(item)
+        finally:
+            self.monitor.resume()
+
+    def _run_process(self, item: Item) -> tuple[str, str | None]:
         spec_file = self.state_dir / f"{item.id}.toml"
         spec_file.write_text(item.spec.to_toml())
         before = set(self.runs_root.glob("*"))
@@ -167,22 +185,25 @@ class Worker:
         with self._proc_lock:
             self.proc = subprocess.Popen([sys.executable, "-m", "rishw", "run", str(spec_file), "--config",
                                           str(self.chamber_file), "--out", str(self.runs_root), "--json"],
-                                         stdout=subprocess.PIPE, stderr=None, env=env, text=True)
+                                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, text=True)
             if self._pending is not None:  # aborted while it was starting
                 self.proc.send_signal(self._pending)
+        said: deque[str] = deque(maxlen=1)
+        relay = threading.Thread(target=_relay, args=(self.proc.stderr, said), name="run stderr", daemon=True)
+        relay.start()
         self.hub.publish("started", item=item.id, name=item.spec.name, plan=item.spec.plan)
         log.info("session started", id=item.id, name=item.spec.name, pid=self.proc.pid)
         try:
             run_dir = self._follow(before, plan)
-            out, _ = self.proc.communicate()
         finally:
             code = self.proc.wait()
+            relay.join(5.0)
             with self._proc_lock:
                 self.proc, self._pending = None, None
-            self.monitor.resume()
         run_dir = run_dir or _new_run(self.runs_root, before)
         summary = _summary(run_dir)
-        ended = (summary or {}).get("ended") or f"failed: rishw run exited {code}"
+        why = f": {said[0]}" if said else ""  # a run refused before it began says why in its last line
+        ended = (summary or {}).get("ended") or f"failed: rishw run exited {code}{why}"
         if self._ending:  # the daemon's reason first, the run's own when it says more
             ended = self._ending if ended in ("done", self._ending) else f"{self._ending} ({ended})"
         return ended, str(run_dir) if run_dir else None
@@ -205,7 +226,9 @@ class Worker:
     def _follow(self, before: set, plan) -> Path | None:
         """The run's live events from its files as they are flushed, until its process ends."""
         run_dir, tails, last_angle = None, {}, 0.0
-        while self.proc.poll() is None:
+        ended = False
+        while not ended:  # and once more after the process ended: its last lines
+            ended = self.proc.poll() is not None
             time.sleep(FOLLOW_S)
             run_dir = run_dir or _new_run(self.runs_root, before)
             if run_dir is None:
@@ -227,13 +250,25 @@ class Worker:
                     self.hub.publish("angle", angle_deg=last_angle)
                 elif stream == "events":
                     for r in new:
-                        if r.get("event") == "turntable stopped" and "why" in r:  # the run's own stop, confirmed
+                        if r.get("event") in ("turntable stopped", UNCONFIRMED) and "why" in r:  # the run's own stop
                             self._table_stopped_by = r
                             self._table_stopped.set()
                         if r.get("level") in ("warning", "error", "critical") or r.get("event") in (
                                 "run started", "rotation started", "run ended"):
                             self.hub.publish("log", **{k: v for k, v in r.items() if isinstance(v, (str, int, float))})
         return run_dir
+
+
+def _relay(stream, said: deque) -> None:
+    """The run's stderr on to the daemon's (its journal), keeping the last line said."""
+    for line in stream:
+        try:
+            sys.stderr.write(line)
+        except (OSError, ValueError):
+            pass
+        if line.strip():
+            said.append(line.strip())
+    stream.close()
 
 
 class _Tail:

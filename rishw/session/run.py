@@ -43,6 +43,7 @@ log = structlog.get_logger("rishw.session")
 
 MOVE_TIMEOUT_S = 120.0
 STALL_S = 1.0  # below half the run's speed this long after the start: the table stopped turning
+UNCONFIRMED = "turntable stop NOT confirmed: check it"
 END_STEPS_S = 10.0  # the step processes killed, CANCEL_SCHEDULE through the RIS link's retries
 BURST = 100  # readings per FETC?: 50 ms at a 0.5 ms aperture
 
@@ -251,8 +252,8 @@ class Run:
                 stopped = self._emergency_stop() if quick else self.turntable.stop_safely()
                 if not quick and interrupts.estop_asked():  # it came while the run was already ending
                     quick, stopped = True, self._emergency_stop()
-                log.info("turntable stopped" if stopped else "turntable stop NOT confirmed: check it", why=ended,
-                         quick_stop=quick)
+                (log.info if stopped else log.error)("turntable stopped" if stopped else UNCONFIRMED, why=ended,
+                                                     quick_stop=quick)
             self.turntable.remove_listener(listener)
             ender.join(END_STEPS_S)
             if ender.is_alive():

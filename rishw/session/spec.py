@@ -49,8 +49,10 @@ class SessionSpec:
                 bound = "> 0" if positive else f"from {lo:g} to {hi:g}"
                 raise ConfigError(f"session {key} = {value!r}: must be {bound}")
 
-        if not isinstance(self.name, str) or not self.name or any(c in self.name for c in "/\\\0"):
-            raise ConfigError(f"session name = {self.name!r}: give a name (in quotes) without slashes")
+        name = self.name
+        if not isinstance(name, str) or not name or any(c in "/\\" or not c.isprintable() for c in name):
+            raise ConfigError(f"session name = {self.name!r}: give a name (in quotes) of printable characters, "
+                              f"without slashes (it names the run's folder)")
         if self.plan not in plans.NAMES:
             raise ConfigError(f"session plan = {self.plan!r}: must be one of {', '.join(plans.NAMES)}")
         if self.sync not in SYNCS:
@@ -152,7 +154,7 @@ def load(what: str) -> SessionSpec:
         data = tomllib.loads(path.read_text())
     except OSError as exc:
         raise ConfigError(f"session file {path}: cannot read it ({exc.strerror})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"session file {path}: not valid TOML ({exc})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, RecursionError) as exc:
+        raise ConfigError(f"session file {path}: not valid TOML ({exc or 'nested too deep'})") from None
     data.setdefault("name", path.stem)
     return from_dict(data, f"session file {path}")
