@@ -79,6 +79,7 @@ def test_row_by_row_device_timed_against_the_truth(chamber, tmp_path):
     assert on_disk["finished"] and len(on_disk["streams"]["samples"]) == s["samples"]
     # the bursts written as they came rebuild the samples exactly (what a killed run is left with)
     streams = on_disk["streams"]
+    assert {r["burst"] for r in streams["readings"]} == {100}, "50 ms bursts at the 0.5 ms aperture"
     rebuilt = samples_from_readings(streams["readings"], streams["position"], streams["steps"])
     assert [(r["t_ns"], r["dbm"], r["step"]) for r in rebuilt] == [(r["t_ns"], r["dbm"], r["step"])
                                                                   for r in streams["samples"]]
@@ -268,6 +269,19 @@ def test_step_cpus_it_may_not_use_are_refused_before_anything_moves(chamber, tmp
     at_deg = backdoor.call("turntable")["position_deg"]
     with pytest.raises(ConfigError, match=r"^\[ris\] step_cpus = \[4096\]: .*nothing moved$"):
         run(SessionSpec(name="t", timing="host"), config.load(None), inst, tmp_path, {"ris": {"step_cpus": [4096]}})
+    assert backdoor.call("turntable")["position_deg"] == at_deg and not any(tmp_path.iterdir())
+
+
+def test_an_aperture_longer_than_the_meters_timeout_allows_is_refused_before_anything_moves(chamber, tmp_path):
+    inst, backdoor = chamber
+    at_deg = backdoor.call("turntable")["position_deg"]
+    timeout_ms, inst.powermeter.timeout_ms = inst.powermeter.timeout_ms, 1500
+    try:
+        with pytest.raises(ConfigError, match=r"^session aperture_s = 1: over half the power meter's timeout "
+                                              r"\(1500 ms\); raise \[powermeter\] timeout_ms .*nothing moved$"):
+            run(SessionSpec(name="t", aperture_s=1.0), config.load(None), inst, tmp_path)
+    finally:
+        inst.powermeter.timeout_ms = timeout_ms
     assert backdoor.call("turntable")["position_deg"] == at_deg and not any(tmp_path.iterdir())
 
 

@@ -45,7 +45,8 @@ MOVE_TIMEOUT_S = 120.0
 STALL_S = 1.0  # below half the run's speed this long after the start: the table stopped turning
 UNCONFIRMED = "turntable stop NOT confirmed: check it"
 END_STEPS_S = 10.0  # the step processes killed, CANCEL_SCHEDULE through the RIS link's retries
-BURST = 100  # readings per FETC?: 50 ms at a 0.5 ms aperture
+BURST_S = 0.05  # a FETC? about this often: the live display, the run files as they come
+MAX_BURST = 100  # readings per FETC? (50 ms at the default 0.5 ms aperture)
 
 
 @dataclass
@@ -123,6 +124,12 @@ class Run:
             raise ConfigError("session timing = \"device\": this RIS controller has no timed latch queue "
                               "(INFO capabilities); use timing = \"host\"; nothing moved")
         self._step_cpus = step_cpus(self.chamber.get("ris", {}))
+        self._burst = max(1, min(MAX_BURST, round(BURST_S / spec.aperture_s)))  # FAST: a reading an aperture
+        timeout_ms = self.inst.powermeter.timeout_ms
+        if self._burst * spec.aperture_s > timeout_ms / 2000:  # each FETC? waits for its burst
+            raise ConfigError(f"session aperture_s = {spec.aperture_s:g}: over half the power meter's timeout "
+                              f"({timeout_ms} ms); raise [powermeter] timeout_ms or shorten the aperture; "
+                              f"nothing moved")
         self.steps = step_records(plan, self.inst.ris.crc_of)
         return plan
 
@@ -223,11 +230,11 @@ class Run:
         def on_burst(values, armed_ns: int, answered_ns: int, period_s: float) -> None:
             # every burst on disk as it comes: a killed run's samples are rebuilt from these
             self.writer.append("readings", {"armed_ns": armed_ns, "answered_ns": answered_ns, "period_s": period_s,
-                                            "burst": BURST, "dbm": values})
+                                            "burst": self._burst, "dbm": values})
             if len(values):
                 self.progress(level_dbm=float(values[-1]))
         try:
-            self._acq_result = self.inst.powermeter.acquire(longest, BURST, on_burst, self._acq_stop)
+            self._acq_result = self.inst.powermeter.acquire(longest, self._burst, on_burst, self._acq_stop)
         except Exception as exc:  # noqa: BLE001 - reported by the run's thread
             self._acq_error = exc if isinstance(exc, RishwError) else PowerMeterError(f"acquisition failed: {exc}")
             log.error("acquisition failed", error=str(exc))
