@@ -74,12 +74,14 @@ class Daemon:
         self.worker.start()
 
     def reload(self) -> None:
-        """SIGHUP: the chamber config read again; the next session and probe use it."""
+        """SIGHUP: the chamber config read again for the probes and the soft-limit check (each
+        session's `rishw run` reads the file itself as it starts)."""
         try:
             self.monitor.reload(self._sections())
             log.info("chamber config reloaded", config=str(self.chamber_file))
         except ConfigError as exc:
-            log.error("chamber config not reloaded: the old one stays", error=str(exc))
+            log.error("chamber config not reloaded: the probes keep the old one, but a session reads the file "
+                      "as it starts, so fix it before the next", error=str(exc))
 
     def check(self, spec) -> None:
         """A submission against the chamber, as far as it is known: the turntable's soft limits."""
