@@ -10,6 +10,7 @@ import socket
 import stat
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -18,7 +19,10 @@ import pytest
 
 from emulator_process import emulator
 from rishw.client import Client, DaemonError
+from rishw.daemon.instruments import InstrumentMonitor
+from rishw.daemon.service import tcp_listener, unix_listener
 from rishw.emulators.backdoor import BackdoorClient
+from rishw.errors import ConfigError
 from rishw.store import read_run
 
 from daemon_process import SESSION, ready, run_daemon, start_daemon, stop, turning
@@ -130,8 +134,6 @@ def test_bad_submissions_get_one_clear_4xx_and_nothing_is_queued(daemon):
 
 
 def test_the_listeners_refuse_a_file_that_is_not_a_socket_and_ports_out_of_range(tmp_path):
-    from rishw.daemon.service import tcp_listener, unix_listener
-    from rishw.errors import ConfigError
     precious = tmp_path / "chamber.toml"
     precious.write_text("[ris]\n")
     with pytest.raises(ConfigError, match="not a socket is there; give another path"):
@@ -140,6 +142,21 @@ def test_the_listeners_refuse_a_file_that_is_not_a_socket_and_ports_out_of_range
     for port in ("0", "99999", "-1"):
         with pytest.raises(ConfigError, match="give ADDRESS:PORT"):
             tcp_listener(f"127.0.0.1:{port}", allow_remote=False)
+
+
+def test_a_session_taken_before_the_first_probes_waits_for_them():
+    """`submit --start` just after the daemon started: not refused as "not checked yet"."""
+    monitor = InstrumentMonitor({})
+    assert set(InstrumentMonitor({}).missing().values()) == {"not checked yet"}
+
+    def first_probes():
+        time.sleep(0.2)
+        with monitor.lock:
+            for state in monitor.state.values():
+                state.update(connected=True, checked=time.time())
+
+    threading.Thread(target=first_probes, daemon=True).start()
+    assert monitor.missing(first_probe_s=10.0) == {}
 
 
 def test_the_soft_limits_are_checked_at_submission(daemon):

@@ -41,12 +41,16 @@ def load_config(args: argparse.Namespace, schema=None) -> configuration.Config:
         ("surface", "spacing_wl"): (args.spacing, "--spacing"),
     }
     if args.feed is not None:
-        kind, _, files = args.feed.partition(":")
+        kind, colon, files = args.feed.partition(":")
         overrides[("feed", "kind")] = (kind, "--feed")
         if kind == "file":
-            amplitude, _, phase = files.partition(",")
-            overrides[("feed", "amplitude")] = (amplitude or None, "--feed")
-            overrides[("feed", "phase")] = (phase or None, "--feed")
+            amplitude, comma, phase = files.partition(",")
+            if not (amplitude and comma and phase):
+                raise ConfigError(f"--feed {args.feed}: give file:AMPLITUDE.csv,PHASE.csv (both files)")
+            overrides[("feed", "amplitude")] = (amplitude, "--feed")
+            overrides[("feed", "phase")] = (phase, "--feed")
+        elif colon:
+            raise ConfigError(f"--feed {args.feed}: only a file feed takes files (file:AMPLITUDE.csv,PHASE.csv)")
     return configuration.load(args.config, overrides, schema)
 
 

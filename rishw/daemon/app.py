@@ -160,11 +160,11 @@ def make_app(daemon, token: str | None = None) -> FastAPI:
     async def events(request: Request):
         """Server-Sent Events: the recent ones first, then each as it happens."""
         hub = daemon.hub
-        subscription = hub.subscribe()
+        subscription, recent = hub.subscribe()
 
         async def stream():
             try:
-                for event in list(hub.recent):
+                for event in recent:
                     yield _sse(event | {"replayed": True})  # from before this stream began
                 while not await request.is_disconnected():
                     try:

@@ -22,21 +22,24 @@ class EventHub:
         self._ids = itertools.count(1)
 
     def publish(self, kind: str, **data) -> None:
-        event = {**data, "id": next(self._ids), "type": kind, "t": time.time()}  # the stream's own keys win
-        with self._lock:
+        closed = []
+        with self._lock:  # ids in the order every subscriber gets them
+            event = {**data, "id": next(self._ids), "type": kind, "t": time.time()}  # the stream's own keys win
             self.recent.append(event)
-            subscribers = list(self._subscribers)
-        for loop, q in subscribers:
-            try:
-                loop.call_soon_threadsafe(_put, q, event)
-            except RuntimeError:  # that loop has closed
-                self.unsubscribe(q)
+            for loop, q in self._subscribers:
+                try:
+                    loop.call_soon_threadsafe(_put, q, event)
+                except RuntimeError:  # that loop has closed
+                    closed.append(q)
+        for q in closed:
+            self.unsubscribe(q)
 
-    def subscribe(self) -> asyncio.Queue:
+    def subscribe(self) -> tuple[asyncio.Queue, list[dict]]:
+        """A queue of the events from now on, and the recent ones before them (none in both)."""
         q: asyncio.Queue = asyncio.Queue(SUBSCRIBER_QUEUE)
         with self._lock:
             self._subscribers.append((asyncio.get_running_loop(), q))
-        return q
+            return q, list(self.recent)
 
     def unsubscribe(self, q: asyncio.Queue) -> None:
         with self._lock:

@@ -53,10 +53,10 @@ class InstrumentMonitor:
     def start(self) -> None:
         self._thread.start()
 
-    def close(self) -> None:
+    def close(self, timeout_s: float = 10.0) -> None:
         self._closed.set()
         self._wake.set()
-        self._thread.join(timeout=10)
+        self._thread.join(timeout=timeout_s)  # a probe under way ends by its own timeouts (a daemon thread)
 
     def alive(self) -> bool:
         return self._thread.is_alive()
@@ -93,7 +93,15 @@ class InstrumentMonitor:
         with self.lock:
             return {n: dict(s) for n, s in self.state.items()}
 
-    def missing(self) -> dict[str, str]:
+    def missing(self, first_probe_s: float = 0.0) -> dict[str, str]:
+        """The instruments not connected, once each has been probed (waiting up to
+        first_probe_s for that: a session started just after the daemon is not refused for it)."""
+        deadline = time.monotonic() + first_probe_s
+        while time.monotonic() < deadline and not self._closed.is_set():
+            with self.lock:
+                if all(s["checked"] is not None for s in self.state.values()):
+                    break
+            time.sleep(0.05)
         with self.lock:
             return {n: s["last_error"] or "not checked yet" for n, s in self.state.items() if not s["connected"]}
 

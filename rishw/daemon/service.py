@@ -103,7 +103,7 @@ class Daemon:
 
     def close(self) -> None:
         self.worker.close(SHUTDOWN_S - 1.0)
-        self.monitor.close()
+        self.monitor.close(0.5)  # within the 5 s promised
         self.hub.close()
 
 

@@ -136,7 +136,7 @@ class Worker:
             self.queue.changed.wait_for(lambda: self._closed.is_set() or (self.running_queue and self.queue.items), 1.0)
             if self._closed.is_set() or not (self.running_queue and self.queue.items):
                 return None
-        missing = self.monitor.missing()
+        missing = self.monitor.missing(first_probe_s=30.0)
         if missing:
             why = "; ".join(f"{n}: {e}" for n, e in missing.items())
             self.stop_queue(f"instruments missing ({why}); the next session waits")

@@ -81,7 +81,11 @@ class PowerMeter:
             self.close()
             raise PowerMeterError(f"power meter at {self.resource}: no answer to *IDN? ({exc}); check that it "
                                   f"is on, the resource string and the network or cable") from None
-        self.errors()  # start from an empty queue
+        try:
+            self.errors()  # start from an empty queue
+        except BaseException:
+            self.close()
+            raise
         log.info("power meter connected", resource=self.resource, identity=self.identity)
 
     def close(self) -> None:
