@@ -3,7 +3,7 @@
 The Unix socket is bound here with mode 0600 and handed to uvicorn (which would make it 0666);
 the TCP listener is loopback only unless allowed, and needs the bearer token. SIGTERM (and
 SIGINT) abort the running session safely (turntable stopped, run files complete) and end the
-service within SHUTDOWN_S; SIGHUP reloads the chamber config for the next session. READY,
+service within SHUTDOWN_S; SIGHUP reloads the chamber config for the probes. READY,
 STATUS and WATCHDOG go to $NOTIFY_SOCKET as datagrams (sdnotify's way, no compiled
 dependency); the watchdog is fed from the main loop, and only while the worker and the
 instrument monitor are alive.
