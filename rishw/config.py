@@ -68,7 +68,15 @@ def _read_toml(path: Path) -> dict[str, Any]:
 
 def build(cls: Callable, values: dict[str, Any], sources: dict[str, str]):
     """cls(**values), the section as a whole (its limits may depend on each other), with an error
-    traced back to the value(s) its message names, else to the section's values."""
+    traced back to the value(s) its message names, else to the section's values. A value whose
+    type is not its parameter's (a bool, int, float or str annotation) is refused first: TOML's
+    true is not a bit count, 1.0 not a whole number, "false" not false."""
+    for key, value in values.items():
+        kinds = _kinds(cls, key)
+        if kinds and not (isinstance(value, bool) if "bool" in kinds else not isinstance(value, bool) and (
+                ("int" in kinds and isinstance(value, int)) or ("float" in kinds and isinstance(value, (int, float)))
+                or ("str" in kinds and isinstance(value, str)))):
+            raise ConfigError(f"{sources[key]}: {value!r} has the wrong type{_expected(cls, key)}")
     try:
         return cls(**values)
     except ConfigError as exc:
@@ -97,15 +105,22 @@ def _join(where: list[str]) -> str:
     return ", ".join(out) or "the defaults"
 
 
-def _expected(cls: Callable, key: str) -> str:
-    """'; give a number' from the parameter's annotation, where there is one."""
+def _kinds(cls: Callable, key: str) -> set[str]:
+    """The plain types of a parameter's annotation ("int", "float | None" -> {"float"}), if only those."""
     try:
         annotation = str(inspect.signature(cls).parameters[key].annotation)
     except (KeyError, TypeError, ValueError):
-        return ""
+        return set()
+    words = set(re.findall(r"\w+", annotation)) - {"None"}
+    return words if words and words <= {"bool", "int", "float", "str"} else set()
+
+
+def _expected(cls: Callable, key: str) -> str:
+    """'; give a number' from the parameter's annotation, where there is one."""
+    kinds = _kinds(cls, key)
     for name, words in (("bool", "true or false"), ("float", "a number"), ("int", "a whole number"),
                         ("str", "a string")):
-        if re.search(rf"\b{name}\b", annotation):
+        if name in kinds:
             return f"; give {words}"
     return ""
 
@@ -162,6 +177,9 @@ def _make_feed(geometry: Geometry, values: dict[str, Any], sources: dict[str, st
         if missing:
             raise ConfigError(f"{where}: the file feed needs the [feed] keys amplitude and phase "
                               f"(paths to .csv or .npy); missing: {', '.join(missing)}")
+        for k in ("amplitude", "phase"):
+            if not isinstance(values[k], str) or not values[k]:
+                raise ConfigError(f"{sources[k]}: {values[k]!r}: give the file's path (in quotes)")
         paths = [Path(values[k]) if Path(values[k]).is_absolute() or sources[k].startswith("--")
                  else base / values[k] for k in ("amplitude", "phase")]
         return feeds.from_files(geometry, *paths)

@@ -118,15 +118,25 @@ class RunWriter:
 def read_stream(path: Path, stream: str) -> list[dict]:
     """Every complete line of a stream (a line cut by a crash is left out)."""
     records = []
+    file = Path(path) / f"{stream}.jsonl"
     try:
-        text = (Path(path) / f"{stream}.jsonl").read_text(encoding="utf-8")
+        lines = file.read_text(encoding="utf-8").splitlines()
     except FileNotFoundError:
         return records
-    for line in text.splitlines():
+    except UnicodeDecodeError as exc:
+        raise RishwError(f"{file}: damaged, not UTF-8 text ({exc})") from None
+    except OSError as exc:
+        raise RishwError(f"{file}: cannot be read ({os_error_text(exc)})") from None
+    for number, line in enumerate(lines, 1):
         try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            break  # the last line, cut by a crash
+            record = json.loads(line)
+        except (json.JSONDecodeError, RecursionError):
+            if number == len(lines):
+                break  # the last line, cut by a crash
+            raise RishwError(f"{file} line {number}: damaged, not JSON") from None
+        if not isinstance(record, dict):
+            raise RishwError(f"{file} line {number}: damaged, not a JSON object")
+        records.append(record)
     return records
 
 
@@ -153,9 +163,14 @@ def _read_json(file: Path):
     if not file.exists():
         return None
     try:
-        return json.loads(file.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        data = json.loads(file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
         raise RishwError(f"{file}: damaged, not JSON ({exc}); the run's .jsonl streams still hold its records") from None
+    except OSError as exc:
+        raise RishwError(f"{file}: cannot be read ({os_error_text(exc)})") from None
+    if not isinstance(data, dict):
+        raise RishwError(f"{file}: damaged, not a JSON object; the run's .jsonl streams still hold its records")
+    return data
 
 
 def list_runs(root: Path) -> list[dict]:

@@ -318,3 +318,61 @@ def test_run_needs_a_session_and_a_chamber(capsys, tmp_path):
     assert "give a SESSION" in fails(capsys, "run")
     assert "no such file and no such preset" in fails(capsys, "run", "paper-nothing")
     assert "no [ris] section" in fails(capsys, "run", "paper-direct", "--out", str(tmp_path / "runs"))
+
+
+@pytest.mark.parametrize("files, needle", [
+    ({"summary.json": "[]"}, "summary.json: damaged, not a JSON object"),
+    ({"summary.json": "{}"}, "a run file is damaged or of another version (KeyError: 'plan')"),
+    ({"events.jsonl": '5\n{"event": "run ended"}\n'}, "events.jsonl line 1: damaged, not a JSON object"),
+    ({"events.jsonl": '{"a": 1}\n{bad\n{"b": 2}\n'}, "events.jsonl line 2: damaged, not JSON"),
+    ({"events.jsonl": b"\xff\xfe"}, "events.jsonl: damaged, not UTF-8"),
+    ({"readings.jsonl": '{"x": 1}\n'}, "a run file is damaged or of another version (KeyError"),
+])
+def test_a_run_whose_files_are_damaged_is_said_in_one_line(capsys, tmp_path, files, needle):
+    run = tmp_path / "a"
+    run.mkdir()
+    (run / "events.jsonl").write_text("")
+    for name, text in files.items():
+        (run / name).write_bytes(text if isinstance(text, bytes) else text.encode())
+    assert needle in fails(capsys, "runs", "show", str(run))
+
+
+@pytest.mark.parametrize("toml, needle", [
+    ("[surface]\nbits = 1.0\n", "[surface] bits: 1.0 has the wrong type; give a whole number"),
+    ("[surface]\nbits = true\n", "[surface] bits: True has the wrong type; give a whole number"),
+    ('[transient]\nenabled = "false"\n', "[transient] enabled: 'false' has the wrong type; give true or false"),
+    ('[feed]\nkind = "file"\namplitude = 5\nphase = "p.csv"\n', "[feed] amplitude: 5: give the file's path"),
+])
+def test_a_config_value_of_another_type_is_refused_not_coerced(capsys, tmp_path, toml, needle):
+    (tmp_path / "c.toml").write_text(toml)
+    assert needle in fails(capsys, "table", "--az", "10", "--config", str(tmp_path / "c.toml"))
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["ris", "--port", "/dev/null", "--baud", "0", "info"], "RIS baud rate 0: give a whole number"),
+    (["ris", "--port", "/dev/null", "--baud", "99999999999999999999", "info"], "RIS baud rate 9999"),
+    (["turntable", "--serial", "/dev/null", "--baud", "99999999999999999999", "status"], "baud=9999"),
+    (["powermeter", "--resource", "TCPIP::nohost.invalid::5025::SOCKET", "idn"], "no answer to *IDN?"),
+    (["runs", "list", ""], "root is empty; give a value"),
+    (["simulate", "--plan", "direct", "--out", ""], "out is empty; give a value"),
+])
+def test_bad_instrument_settings_and_empty_values_are_one_line(capsys, argv, needle):
+    assert needle in fails(capsys, *argv)
+
+
+@pytest.mark.parametrize("argv", [["--plan", "flip-budget", "--steps", "0"], ["--compare", "--steps", "17"],
+                                  ["--plan", "flip-budget", "--seed=-1"]])
+def test_a_refused_simulation_leaves_no_folder(capsys, tmp_path, argv):
+    """--steps 0 was 16 steps; --compare wrote the plans before the refused one."""
+    fails(capsys, "simulate", *argv, "--out", str(tmp_path / "s"))
+    assert not (tmp_path / "s").exists()
+
+
+def test_ris_settings_of_the_wrong_kind_are_refused_by_the_driver():
+    from rishw.drivers.ris import RisController, RisError
+    from rishw.session.instruments import make_ris
+    with pytest.raises(ConfigError, match=r"\[ris\] retries = 2.5: must be a whole number"):
+        make_ris({"port": "/dev/null", "retries": 2.5})
+    for kwargs, needle in (({"retries": True}, "RIS retries True"), ({"timeout_s": float("inf")}, "RIS timeout_s inf")):
+        with pytest.raises(RisError, match=needle):
+            RisController("/dev/null", 115200, **kwargs)

@@ -78,7 +78,7 @@ def test_config_file_and_flag_override(capsys, tmp_path):
     ('[feed]\nkind = "lens"\n', "'lens' is not a feed; allowed: horn, uniform, file"),
     ('[feed]\nkind = "file"\namplitude = "a.csv"\n', "missing: phase"),
     ('[feed]\nq = -1\n', "[feed] q: q=-1: must be from 0 to 50"),
-    ('[link]\ndistance_m = "far"\n', "[link] distance_m: distance_m='far'"),
+    ('[link]\ndistance_m = "far"\n', "[link] distance_m: 'far' has the wrong type; give a number"),
     ('[surface\nrows = 16\n', "is not valid TOML"),
 ])
 def test_bad_config_gets_a_clear_error(capsys, tmp_path, toml, needle):

@@ -45,7 +45,7 @@ def test_ris_status_says_never_before_the_first_latch(capsys):
 
 def test_ris_cli_errors(capsys):
     assert main(["ris", "info"]) == 2
-    assert "no port" in capsys.readouterr().err
+    assert "no RIS controller: give --port URL" in capsys.readouterr().err
     assert main(["ris", "--port", "/dev/does-not-exist", "info"]) == 2
     err = capsys.readouterr().err
     assert "/dev/does-not-exist: cannot open the port" in err and "Traceback" not in err

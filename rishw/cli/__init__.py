@@ -77,6 +77,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logs.configure(level="warning" if args.quiet else "info")
     name = f"rishw {args.command}"
+    empty = [k for k, v in vars(args).items() if v == "" or isinstance(v, list) and "" in v]
+    if empty:  # an empty path is not the current folder, an empty address not the default
+        print(f"{name}: error: {empty[0].replace('_', '-')} is empty; give a value", file=sys.stderr)
+        return 2
     try:
         code = int(args.func(args) or 0)
         sys.stdout.flush()  # what was printed, out now: a full disk is told below, not at exit
@@ -87,6 +91,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as exc:  # rishw.interrupts.Interrupted carries its signal's exit code
         print(f"{name}: interrupted", file=sys.stderr)
         return getattr(exc, "exit_code", 130)
+    except MemoryError:
+        print(f"{name}: error: out of memory; ask for less (fewer steps, a coarser --dt, a smaller surface)",
+              file=sys.stderr)
+        return 2
     except BrokenPipeError:
         _drop_stdout()
         return 0

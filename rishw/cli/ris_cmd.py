@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import math
-
 from firmware_protocol import NO_TIME
 from rishw.cli.common import add_surface_flags, load_config, print_json
-from rishw.drivers.ris import RisController
 from rishw.errors import ConfigError
+from rishw.session.instruments import make_ris
 from rishw.tablefile import load_table, table_json
 
 
@@ -32,18 +30,7 @@ def cmd_ris(args) -> None:
     cfg = load_config(args)
     settings = cfg.section("ris")
     url = args.port or settings.get("port")
-    if not url:
-        raise ConfigError("no port: give --port URL (a device path, a pty, socket://HOST:PORT) or [ris] port")
-    baud = args.baud or settings.get("baud", 115200)
-    for key in ("baud", "retries", "reconnect_s", "timeout_s"):
-        value = settings.get(key)
-        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
-                                  or not math.isfinite(value) or value < 0):
-            raise ConfigError(f"{cfg.sources[('ris', key)]}: {value!r} must be a finite number >= 0")
-    kwargs = {k: settings[k] for k in ("retries", "reconnect_s") if k in settings}
-    if "timeout_s" in settings:
-        kwargs["timeout_s"] = settings["timeout_s"]
-    with RisController(url, baud, **kwargs) as ris:
+    with make_ris(settings, args.port, args.baud) as ris:
         info = ris.info
         if args.action == "info":
             if args.json:

@@ -56,13 +56,13 @@ def cmd_run(args) -> int:
         raise ConfigError("give a SESSION (a TOML file or a preset name; rishw run --list shows the presets)")
     spec = session.load(args.session)
     cfg = load_config(args)
-    root = output_dir(args.out)
     raise_thread_priority(why="rishw run")  # before the drivers' threads, which inherit it
     emulator_args = surface_args(args)
     inst = None
     with signals_raise(SIGNALS + (ESTOP,)):
         try:
             with session.chamber(cfg, args.emulated, emulator_args) as (inst, sections, _):
+                root = output_dir(args.out)  # once the chamber is there: a refused run leaves no folder
                 with Progress(spec.name) as progress:
                     result = session.run(spec, cfg, inst, root, sections, progress.update)
         except Interrupted as exc:
@@ -135,11 +135,21 @@ class Progress:
 
 
 def cmd_runs(args) -> int:
-    from rishw import store
-    from rishw.session import analysis
-
     if args.action in ("list", "show") and (args.socket or args.url):
         return _daemon_runs(args)
+    try:
+        return _local_runs(args)
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:  # a file of the run lacks what it should hold
+        where = args.root if args.action == "list" else args.path
+        raise RishwError(f"{where}: a run file is damaged or of another version ({type(exc).__name__}: {exc}); "
+                         f"its .jsonl streams hold the records") from None
+
+
+def _local_runs(args) -> int:
+    from rishw import store
+    from rishw.cli.surface_cmds import plot_path
+    from rishw.session import analysis
+
     if args.action == "list":
         if not Path(args.root).is_dir():
             raise RishwError(f"{args.root}: no such folder; give the folder that holds the runs (rishw runs list "
@@ -168,7 +178,7 @@ def cmd_runs(args) -> int:
     offset = np.array([s["dbm"] - (s["sim_dbm"] if s["sim_dbm"] is not None else np.nan) for s in samples])
     data = {"t_ns": np.array([s["t_ns"] for s in samples]), "angle_deg": np.array([s["angle_deg"] or np.nan for s in samples]),
             "level_db": np.array([s["dbm"] for s in samples]), "sim_db": np.array([s["dbm"] for s in samples]) - offset}
-    out = Path(args.out) if args.out else Path(args.path) / "level.png"
+    out = plot_path(args.out) if args.out else Path(args.path) / "level.png"  # no silent .png added
     analysis.figure(out, data, run["summary"]["steps_detail"] if run["summary"] else run["streams"]["steps"],
                     Path(args.path).name, ylabel="level (dBm)")
     print(f"wrote {out}")

@@ -60,14 +60,20 @@ def _order(text: str | None):
     return text
 
 
-def run_plans(cfg, names, move: plans.Move, args, out: Path, log=print) -> dict[str, dict]:
+def make_plans(cfg, names, move: plans.Move, args) -> dict[str, plans.Plan]:
+    """Every plan asked for, before anything is written: a refused one leaves no folder behind."""
     if not (np.isfinite(args.dt) and 1e-6 <= args.dt <= move.duration_s):
         raise ConfigError(f"--dt {args.dt}: must be from 1e-6 s to the duration of the move")
+    return {name: plans.build(name, cfg.surface, move, steps=args.steps, flips=16 if args.flips is None else args.flips,
+                              order=_order(args.order), at_s=args.switch_at, max_simultaneous=args.max_simultaneous)
+            for name in names}
+
+
+def run_plans(cfg, built: dict[str, plans.Plan], move: plans.Move, args, out: Path, log=print) -> dict[str, dict]:
     model = cfg.transient if args.seed is None else dataclasses.replace(cfg.transient, seed=args.seed)
     results, traces = {}, {}
-    for name in names:
-        plan = plans.build(name, cfg.surface, move, steps=args.steps, flips=16 if args.flips is None else args.flips,
-                           order=_order(args.order), at_s=args.switch_at, max_simultaneous=args.max_simultaneous)
+    names = list(built)
+    for name, plan in built.items():
         trace = simulate.run(cfg.surface, plan, args.dt, model)
         folder = out / name if len(names) > 1 else out
         results[name] = simulate.write(folder, cfg.surface, cfg.link, plan, trace, model)
@@ -101,7 +107,10 @@ def cmd_simulate(args) -> None:
         move = plans.Move(args.start, args.stop, args.duration, args.el)
     except ConfigError as exc:
         raise ConfigError(f"--from/--to/--el/--duration: {exc}") from None
+    if args.seed is not None:
+        dataclasses.replace(cfg.transient, seed=args.seed)  # checked before the folder exists
+    built = make_plans(cfg, names, move, args)
     out = output_dir(args.out)
     with writing("--out", out):
-        run_plans(cfg, names, move, args, out)
+        run_plans(cfg, built, move, args, out)
     print(f"results in {out.resolve()}")

@@ -45,6 +45,14 @@ class Acquisition:
 
 class PowerMeter:
     def __init__(self, resource: str, backend: str = "@py", timeout_ms: int = 2000) -> None:
+        if not isinstance(resource, str) or not resource:
+            raise PowerMeterError(f"power meter resource {resource!r}: give a VISA resource string (in quotes), "
+                                  f"e.g. TCPIP::192.168.1.20::INSTR")
+        if not isinstance(backend, str):
+            raise PowerMeterError(f"power meter backend {backend!r}: give a pyvisa backend string, e.g. \"@py\"")
+        if isinstance(timeout_ms, bool) or not isinstance(timeout_ms, int) or not 1 <= timeout_ms <= 3_600_000:
+            raise PowerMeterError(f"power meter timeout_ms {timeout_ms!r}: give a whole number of ms from 1 to "
+                                  f"3600000")
         self.resource = resource
         self.backend = backend
         self.timeout_ms = timeout_ms
@@ -77,7 +85,7 @@ class PowerMeter:
             self.inst = self.rm.open_resource(self.resource, read_termination="\n", write_termination="\n",
                                               timeout=self.timeout_ms)
             self.identity = self.inst.query("*IDN?").strip()
-        except (pyvisa.errors.VisaIOError, OSError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001 - pyvisa-py raises a bare Exception for a host it cannot reach
             self.close()
             raise PowerMeterError(f"power meter at {self.resource}: no answer to *IDN? ({exc}); check that it "
                                   f"is on, the resource string and the network or cable") from None

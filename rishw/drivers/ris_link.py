@@ -56,6 +56,14 @@ class RisStateError(RisError):
 class RisLink:
     def __init__(self, url: str, baudrate: int = 115200, *, timeout_s: float | None = None, retries: int = 3,
                  reconnect_s: float = 5.0) -> None:
+        if isinstance(baudrate, bool) or not isinstance(baudrate, int) or not 50 <= baudrate <= 20_000_000:
+            raise RisError(f"RIS baud rate {baudrate!r}: give a whole number from 50 to 20000000")
+        if isinstance(retries, bool) or not isinstance(retries, int) or not 0 <= retries <= 100:
+            raise RisError(f"RIS retries {retries!r}: give a whole number from 0 to 100")
+        for name, value in (("timeout_s", timeout_s), ("reconnect_s", reconnect_s)):
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                      or not 0 <= value <= 3600):
+                raise RisError(f"RIS {name} {value!r}: give a number of seconds from 0 to 3600")
         self.url = url
         self.baudrate = baudrate
         self.retries = retries

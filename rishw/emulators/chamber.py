@@ -59,6 +59,8 @@ class RisEmulatorSettings:
             raise ConfigError(f"queue_depth={self.queue_depth!r}: must be from 1 to 255")
         if not isinstance(self.timed_latch_queue, bool):
             raise ConfigError(f"timed_latch_queue={self.timed_latch_queue!r}: must be true or false")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"seed={self.seed!r}: must be a whole number >= 0")
 
 
 class Chamber:

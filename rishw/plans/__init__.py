@@ -16,7 +16,7 @@ def build(name: str, surface, move: Move, steps: int | None = None, flips: int =
     if name == "row-by-row":
         return row_by_row.build(surface, move, steps, order)
     if name == "flip-budget":
-        return flip_budget.build(surface, move, steps or 16, flips, max_simultaneous)
+        return flip_budget.build(surface, move, 16 if steps is None else steps, flips, max_simultaneous)
     from rishw.errors import ConfigError
 
     raise ConfigError(f"plan {name!r}: must be one of {', '.join(NAMES)}")

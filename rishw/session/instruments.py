@@ -73,7 +73,7 @@ def make_ris(settings: dict, port: str | None = None, baud: int | None = None) -
     for key in ("reconnect_s", "timeout_s", "processing_delay_s"):
         _number(settings, key, "[ris]")
     kwargs = {k: settings[k] for k in ("retries", "reconnect_s", "timeout_s") if k in settings}
-    return RisController(url, baud or settings.get("baud", 115200), **kwargs)
+    return RisController(url, baud if baud is not None else settings.get("baud", 115200), **kwargs)
 
 
 def make_powermeter(settings: dict) -> PowerMeter:
@@ -81,8 +81,8 @@ def make_powermeter(settings: dict) -> PowerMeter:
     if not isinstance(resource, str) or not resource:
         raise ConfigError("no power meter: give [powermeter] resource, a VISA resource string such as "
                           "TCPIP::192.168.1.20::INSTR")
-    _number(settings, "timeout_ms", "[powermeter]", 1)
-    return PowerMeter(resource, settings.get("backend", "@py"), int(settings.get("timeout_ms", 2000)))
+    _number(settings, "timeout_ms", "[powermeter]", 1, whole=True)
+    return PowerMeter(resource, settings.get("backend", "@py"), settings.get("timeout_ms", 2000))
 
 
 @dataclass

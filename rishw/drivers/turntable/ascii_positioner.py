@@ -52,6 +52,8 @@ class AsciiPositioner(Turntable):
                  speed_presets=SPEED_PRESETS_DEG_S, lost_after_s: float = 1.0, reset_fault: bool = False,
                  **limits) -> None:
         super().__init__(**limits)
+        if isinstance(baudrate, bool) or not isinstance(baudrate, int) or not 50 <= baudrate <= 20_000_000:
+            raise TurntableError(f"baud={baudrate!r}: give a whole number from 50 to 20000000")
         presets = tuple(speed_presets)
         if not (1 <= len(presets) <= 8 and all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0
                                                for v in presets)):
