@@ -353,6 +353,13 @@ def test_a_config_value_of_another_type_is_refused_not_coerced(capsys, tmp_path,
     (["ris", "--port", "/dev/null", "--baud", "99999999999999999999", "info"], "RIS baud rate 9999"),
     (["turntable", "--serial", "/dev/null", "--baud", "99999999999999999999", "status"], "baud=9999"),
     (["powermeter", "--resource", "TCPIP::nohost.invalid::5025::SOCKET", "idn"], "no answer to *IDN?"),
+    (["ris", "--port", "socket://127.0.0.1:99999", "info"], "give socket://HOST:PORT, the port from 1 to 65535"),
+    (["turntable", "--can", "/dev/null", "--baud", "9600", "status"], "--baud: not for a CAN drive"),
+    (["turntable", "--serial", "/dev/null", "--bitrate", "250000", "status"], "--bitrate: not for a positioner"),
+    (["powermeter", "--resource", "TCPIP::127.0.0.1::9::SOCKET", "--freq", "0", "read"], "--freq 0: give"),
+    (["table", "--az", "10", "--phi0", "1e20"], "--phi0 1e+20: give a reference phase in radians"),
+    (["pattern", "--az", "10", "--from", "10", "--to", "10"], "need --from < --to"),
+    (["pattern", "--az", "10", "--step", "1e300"], "no larger than the cut"),
     (["runs", "list", ""], "root is empty; give a value"),
     (["simulate", "--plan", "direct", "--out", ""], "out is empty; give a value"),
 ])
@@ -376,3 +383,13 @@ def test_ris_settings_of_the_wrong_kind_are_refused_by_the_driver():
     for kwargs, needle in (({"retries": True}, "RIS retries True"), ({"timeout_s": float("inf")}, "RIS timeout_s inf")):
         with pytest.raises(RisError, match=needle):
             RisController("/dev/null", 115200, **kwargs)
+
+
+def test_a_feed_file_that_is_complex_or_empty_is_one_line(capsys, tmp_path):
+    import numpy as np
+    np.save(tmp_path / "c.npy", np.ones((16, 16)) * (1 + 1j))
+    np.savetxt(tmp_path / "ok.csv", np.zeros((16, 16)), delimiter=",")
+    (tmp_path / "empty.csv").write_text("")
+    assert "complex values" in fails(capsys, "feed", "--feed", f"file:{tmp_path / 'c.npy'},{tmp_path / 'ok.csv'}")
+    assert "empty.csv: cannot be read" in fails(capsys, "feed", "--feed",
+                                                f"file:{tmp_path / 'empty.csv'},{tmp_path / 'ok.csv'}")

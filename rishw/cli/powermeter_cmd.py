@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 from rishw import config as configuration
 from rishw.cli.common import print_json
 from rishw.drivers.powermeter import PowerMeter, PowerMeterError
@@ -33,6 +35,8 @@ def cmd_powermeter(args) -> int:
         raise ConfigError("no power meter: give --resource R (a VISA resource) or [powermeter] resource")
     if args.action == "acquire" and not args.duration > 0:
         raise ConfigError(f"--duration {args.duration:g}: give the seconds to acquire, > 0")
+    if not (math.isfinite(args.freq) and 1e6 <= args.freq <= 1e12):
+        raise ConfigError(f"--freq {args.freq:g}: give the frequency correction in Hz, from 1e6 to 1e12")
     with PowerMeter(resource) as meter:
         if args.action == "idn":
             _show(args, {"resource": resource, "identity": meter.identity}, meter.identity)

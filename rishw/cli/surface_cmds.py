@@ -65,8 +65,9 @@ def check_angle(value: float, flag: str, limit: float = 90.0) -> float:
 def cut_axis(start: float, stop: float, step: float) -> np.ndarray:
     check_angle(start, "--from")
     check_angle(stop, "--to")
-    if not (np.isfinite(step) and step > 0) or stop < start:
-        raise ConfigError(f"--from {start} --to {stop} --step {step}: need --from <= --to and a positive --step")
+    if not (np.isfinite(step) and 0 < step <= stop - start):
+        raise ConfigError(f"--from {start} --to {stop} --step {step}: need --from < --to and a positive --step "
+                          f"no larger than the cut")
     if (stop - start) / step > 1_000_000:
         raise ConfigError(f"--step {step}: gives more than a million points; take a larger step")
     return np.round(start + step * np.arange(int(np.floor((stop - start) / step + 1e-9)) + 1), 10) + 0.0
@@ -89,6 +90,8 @@ def _tables(args, cfg) -> list[tuple[str, np.ndarray]]:
 def cmd_table(args) -> None:
     cfg = load_config(args)
     s = cfg.surface
+    if args.phi0 is not None and not (np.isfinite(args.phi0) and abs(args.phi0) <= 2 * np.pi):
+        raise ConfigError(f"--phi0 {args.phi0}: give a reference phase in radians from -2 pi to 2 pi")
     table, phi0 = s.synthesize(check_angle(args.az, "--az"), check_angle(args.el, "--el"), args.phi0)
     if args.json:
         print_json(table_json(table, s.geometry.bits, az_deg=args.az, el_deg=args.el, phi0_rad=round(phi0, 9)))

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections import deque
+from urllib.parse import urlsplit
 
 import numpy as np
 import serial
@@ -56,6 +57,10 @@ class RisStateError(RisError):
 class RisLink:
     def __init__(self, url: str, baudrate: int = 115200, *, timeout_s: float | None = None, retries: int = 3,
                  reconnect_s: float = 5.0) -> None:
+        if isinstance(url, str) and url.startswith("socket://"):
+            host, _, port = urlsplit(url).netloc.rpartition(":")
+            if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+                raise RisError(f"RIS port {url}: give socket://HOST:PORT, the port from 1 to 65535")
         if isinstance(baudrate, bool) or not isinstance(baudrate, int) or not 50 <= baudrate <= 20_000_000:
             raise RisError(f"RIS baud rate {baudrate!r}: give a whole number from 50 to 20000000")
         if isinstance(retries, bool) or not isinstance(retries, int) or not 0 <= retries <= 100:

@@ -7,6 +7,7 @@ or two measured matrices from files.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -62,12 +63,16 @@ def uniform(geometry: Geometry) -> Feed:
 
 def _load_matrix(path: Path, shape: tuple[int, int], what: str) -> np.ndarray:
     try:
-        if path.suffix == ".npy":
-            data = np.load(path, allow_pickle=False)
-        else:
-            data = np.loadtxt(path, delimiter=",", ndmin=2)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # numpy warns of an empty file: a reason, not a second line
+            if path.suffix == ".npy":
+                data = np.load(path, allow_pickle=False)
+            else:
+                data = np.loadtxt(path, delimiter=",", ndmin=2)
+        if np.iscomplexobj(data):
+            raise ValueError("complex values; give the amplitude and the phase as two real matrices")
         data = np.asarray(data, dtype=float)
-    except (OSError, ValueError, TypeError) as exc:
+    except (OSError, ValueError, TypeError, UserWarning) as exc:
         raise ConfigError(f"feed {what} file {path}: cannot be read ({exc}); give a .npy or a comma-separated .csv") from None
     if data.shape != shape:
         raise ConfigError(f"feed {what} file {path}: has shape {data.shape}, the surface needs {shape} (rows x cols)")

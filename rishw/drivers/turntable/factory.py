@@ -50,8 +50,13 @@ def make_turntable(s: dict, *, serial: str | None = None, can: str | None = None
     serial_port = serial or (s.get("port") if s.get("kind") == "serial" else None)
     can_channel = can or (s.get("channel") if s.get("kind", "can") == "can" else None)
     given = {k: v for k, v in can_overrides.items() if v is not None}  # 0 included: then an error, not the default
+    serial_drive = bool(serial_port and not can)
+    not_for_it = sorted(set(given) - ({"baud"} if serial_drive else {"interface", "bitrate", "node_id", "counts_per_deg"}))
+    if not_for_it:
+        flags = ", ".join("--" + k.replace("_", "-") for k in not_for_it)
+        raise ConfigError(f"{flags}: not for {'a positioner on --serial' if serial_drive else 'a CAN drive'}; drop it")
     try:
-        if serial_port and not can:
+        if serial_drive:
             extra = {k: s[k] for k in ("speed_presets",) if k in s}
             return AsciiPositioner(serial_port, given.get("baud", s.get("baud", 9600)), reset_fault=reset_fault,
                                    **extra, **common)
