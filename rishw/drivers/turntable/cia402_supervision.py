@@ -97,11 +97,13 @@ class Supervision:
         the link is lost."""
         if not self._sync_on:
             return False
-        for what, seen in (("position", self._stream_ns), ("statusword and velocity (TPDO2)", self._status_ns)):
-            age_s = (now - seen) / 1e9
-            if age_s > self.stale_after_s:
-                self._link_lost(f"no {what} from the drive for {age_s * 1000:.0f} ms")
-                return True
+        position_s, status_s = (now - self._stream_ns) / 1e9, (now - self._status_ns) / 1e9
+        if position_s > self.stale_after_s:
+            self._link_lost(f"no position from the drive for {position_s * 1000:.0f} ms")
+            return True
+        if status_s > self.stale_after_s and position_s < self.stale_after_s / 2:  # not both going quiet
+            self._link_lost(f"no statusword and velocity (TPDO2) from the drive for {status_s * 1000:.0f} ms")
+            return True
         return False
 
     def _heard_again(self) -> None:
