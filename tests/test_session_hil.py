@@ -97,8 +97,9 @@ def test_row_by_row_device_timed_against_the_truth(chamber, tmp_path):
 
 def test_a_prediction_that_moves_rebooks_what_is_pending(chamber, tmp_path):
     """A drag from 4 deg on slows the table by 1% (within the angle fit's tolerance): the crossings
-    booked at the old speed come later by up to 3 ms (0.3 s ahead), so what is pending is
-    cancelled and booked again, and the device latches each step once, at its last booking."""
+    booked at the old speed come later by up to 3 ms (0.3 s ahead); the angle fit sees the newest
+    positions leave its line and starts again at them, what is pending is cancelled and booked
+    again, and the device latches each step once, at its last booking."""
     inst, backdoor = chamber
     backdoor.call("turntable_drag", speed_factor=0.99, from_deg=4.0)
     try:
@@ -118,9 +119,11 @@ def test_a_prediction_that_moves_rebooks_what_is_pending(chamber, tmp_path):
     assert np.percentile(latch_error_us, 99) <= 150, latch_error_us  # at the last booking, not the first
     true_angle = np.array(backdoor.call("angles", times_ns=true_ns.tolist())["angles_deg"])
     angle_error = np.abs(true_angle - np.array([st["angle_deg"] for st in steps]))
-    # past 6 deg: 13-20 mdeg rebooked (the 1 s angle fit still holds the faster table), 36-42
-    # mdeg booked once (measured 2026-12-18); the median is robust to one late drive sample
-    assert np.median(angle_error[[st["angle_deg"] > 6.0 for st in steps]]) <= 0.03, angle_error
+    # past 6 deg (0.2 s after the drag's start): 0.1-3.6 mdeg, the angle fit restarted at the
+    # change; 13-20 mdeg with the fit over its whole 1 s window, 36-42 mdeg booked once (measured
+    # 2026-12-18); the median is robust to one late drive sample
+    assert np.median(angle_error[[st["angle_deg"] > 6.0 for st in steps]]) <= 0.01, angle_error
+    assert any(e.get("event", "").startswith("the table's speed changed") for e in events)
     assert backdoor.call("state")["queue_len"] == 0 and not backdoor.call("turntable")["moving"]
 
 

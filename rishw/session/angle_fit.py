@@ -2,7 +2,9 @@
 
 At constant velocity, angle against CLOCK_MONOTONIC is a line; a least-squares fit over the
 last `window_s` of the timestamped stream averages the encoder's steps and the drive's ripple,
-and is refitted with every sample, so each prediction uses the newest motion.
+and is refitted with every sample, so each prediction uses the newest motion. A change of
+speed under the window (a load, friction) is told from noise by the newest tenth of a second
+leaving the line together; the window then starts again there.
 """
 
 from __future__ import annotations
@@ -12,8 +14,18 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+import structlog
 
 from rishw.drivers.turntable.base import PositionSample
+
+log = structlog.get_logger("rishw.session")
+
+CHANGE_S = 0.1  # the newest positions, which must agree with the line through the window
+CHANGE_SAMPLES = 5  # at least this many of them (10 ms SYNC: half of them)
+CHANGE_BEFORE_S = 0.5  # and the line before them this long (a shorter one follows the drive's ripple)
+CHANGE_SHARE = 0.8  # this share of them further off the line through the ones before than
+CHANGE_SIGMAS = 5.0  # this many of its rms, and
+CHANGE_MIN_DEG = 0.002  # this (a count is 0.1 mdeg; the emulated 0.2% ripple 1 mdeg at 10 deg/s)
 
 
 @dataclass(frozen=True)
@@ -41,6 +53,9 @@ class AngleFit:
         self.tolerance = tolerance
         self._samples: deque[tuple[int, float]] = deque()
         self._lock = threading.Lock()
+        self.restarts = 0  # how often the speed changed under the window
+        self._added = 0  # samples added or cleared: the step loops ask every 2 ms, samples come every 10
+        self._cached: tuple[int, Line | None] = (-1, None)
 
     def add(self, sample: PositionSample) -> None:
         """A turntable listener: keep it short (the driver's receive thread calls it). Only
@@ -49,36 +64,91 @@ class AngleFit:
         if v is None or abs(v - self.speed_deg_s) > self.tolerance * self.speed_deg_s:
             with self._lock:
                 self._samples.clear()  # not at speed (yet, or any more): no line through it
+                self._added += 1
             return
         with self._lock:
+            self._added += 1
             self._samples.append((sample.t_ns, sample.angle_deg))
             while self._samples and self._samples[0][0] < sample.t_ns - self.window_ns:
                 self._samples.popleft()
 
     def line(self) -> Line | None:
-        """The fit over the window, or None while it holds too few samples or no motion."""
+        """The fit over the window, or None while it holds too few samples or no motion; fitted
+        once per new sample."""
         with self._lock:
-            if len(self._samples) < self.min_samples:
-                return None
-            data = np.array(self._samples, dtype=float)
-        return robust_line(data[:, 0], data[:, 1])
+            if self._cached[0] == self._added:
+                return self._cached[1]
+            added = self._added
+            data = np.array(self._samples, dtype=float) if len(self._samples) >= self.min_samples else None
+        line = None if data is None else self._fit(data[:, 0], data[:, 1])
+        self._cached = (added, line)
+        return line
+
+    def _fit(self, t: np.ndarray, a: np.ndarray) -> Line | None:
+        """When the newest positions leave the line together, the table's speed changed (a load,
+        a drag): the window then starts again at them, so the line follows in a tenth of a
+        second, not in a whole window."""
+        recent = t >= t[-1] - CHANGE_S * 1e9
+        before = self._changed(t, a, recent)
+        if before is None:
+            return robust_line(t, a)
+        since = int(t[recent][0])
+        with self._lock:
+            while self._samples and self._samples[0][0] < since:
+                self._samples.popleft()
+        self.restarts += 1
+        line = robust_line(t[recent], a[recent])
+        log.info("the table's speed changed: the angle fit starts again", before_deg_s=round(before.velocity_deg_s, 4),
+                 now_deg_s=None if line is None else round(line.velocity_deg_s, 4))
+        return line
+
+    def _changed(self, t: np.ndarray, a: np.ndarray, recent: np.ndarray) -> Line | None:
+        """The line through the positions before the newest ones, if most of the newest left it
+        (a few do when their stamps came late under load; a change of speed takes them all)."""
+        if recent.sum() < CHANGE_SAMPLES or t[-1] - t[0] < (CHANGE_S + CHANGE_BEFORE_S) * 1e9:
+            return None
+        before = robust_line(t[~recent], a[~recent])
+        if before is None:
+            return None
+        offsets = a[recent] - (before.angle_deg + before.velocity_deg_s * (t[recent] - before.ref_ns) / 1e9)
+        bound = max(CHANGE_SIGMAS * before.rms_deg, CHANGE_MIN_DEG)
+        share = max(np.sum(offsets > bound), np.sum(offsets < -bound)) / len(offsets)
+        return before if share >= CHANGE_SHARE else None
 
 
 def robust_line(t_ns: np.ndarray, angle_deg: np.ndarray, ref_ns: int | None = None) -> Line | None:
-    """Least squares, then again without the samples far off the first line: a sample stamped
-    with the wrong instant (a reply that came late under load) must not bend the line."""
+    """Least squares over the samples near a robust first line: a sample stamped with the wrong
+    instant (a reply that came late under load) must not bend the line. The first line is the
+    median slope between samples half the span apart and the median offset from it (a first
+    least-squares line was bent by one such sample enough to throw out good ones)."""
     ref_ns = int(t_ns[-1]) if ref_ns is None else ref_ns
     t = (np.asarray(t_ns, dtype=float) - ref_ns) / 1e9
     a = np.asarray(angle_deg, dtype=float)
-    keep = np.ones(len(t), dtype=bool)
+    half = len(t) // 2
+    if half < 2:
+        return None
+    apart = t[half:] - t[:-half]
+    if not (apart > 0).any():
+        return None
+    slope = float(np.median((a[half:] - a[:-half])[apart > 0] / apart[apart > 0]))
+    intercept = float(np.median(a - slope * t))
     for _ in range(2):
+        residual = a - (slope * t + intercept)
+        spread = 1.4826 * np.median(np.abs(residual - np.median(residual)))
+        keep = np.abs(residual) <= max(3 * spread, 1e-3)
         if keep.sum() < 3:
             return None
-        slope, intercept = np.polyfit(t[keep], a[keep], 1)
-        residual = a - (slope * t + intercept)
-        spread = 1.4826 * np.median(np.abs(residual[keep] - np.median(residual[keep])))
-        keep = np.abs(residual) <= max(3 * spread, 1e-3)
+        slope, intercept = _least_squares(t[keep], a[keep])
     if abs(slope) < 1e-6:
         return None
-    rms = float(np.sqrt(np.mean(residual[keep] ** 2))) if keep.any() else float("nan")
-    return Line(ref_ns, float(intercept), float(slope), rms, int(keep.sum()))
+    residual = a[keep] - (slope * t[keep] + intercept)
+    return Line(ref_ns, intercept, slope, float(np.sqrt(np.mean(residual ** 2))), int(keep.sum()))
+
+
+def _least_squares(t: np.ndarray, a: np.ndarray) -> tuple[float, float]:
+    """Slope and intercept, in closed form: np.polyfit's SVD costs ten times more, and the step
+    loops refit every 2 ms."""
+    t_mean, a_mean = t.mean(), a.mean()
+    dt = t - t_mean
+    slope = float(np.dot(dt, a - a_mean) / np.dot(dt, dt))
+    return slope, float(a_mean - slope * t_mean)
