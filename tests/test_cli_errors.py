@@ -352,7 +352,10 @@ def test_a_config_value_of_another_type_is_refused_not_coerced(capsys, tmp_path,
     (["ris", "--port", "/dev/null", "--baud", "0", "info"], "RIS baud rate 0: give a whole number"),
     (["ris", "--port", "/dev/null", "--baud", "99999999999999999999", "info"], "RIS baud rate 9999"),
     (["turntable", "--serial", "/dev/null", "--baud", "99999999999999999999", "status"], "baud=9999"),
-    (["powermeter", "--resource", "TCPIP::nohost.invalid::5025::SOCKET", "idn"], "no answer to *IDN?"),
+    (["powermeter", "--resource", "TCPIP::nohost.invalid::5025::SOCKET", "idn"], "cannot open it (could not connect"),
+    (["powermeter", "--resource", "GPIB0::12::INSTR", "idn"], "GPIB0::12::INSTR: cannot open it"),  # was two lines
+    (["--bogus"], "rishw: error: unrecognized arguments: --bogus"),  # was "required: COMMAND"
+    ([], "rishw: error: give a COMMAND"),
     (["ris", "--port", "socket://127.0.0.1:99999", "info"], "give socket://HOST:PORT, the port from 1 to 65535"),
     (["turntable", "--can", "/dev/null", "--baud", "9600", "status"], "--baud: not for a CAN drive"),
     (["turntable", "--serial", "/dev/null", "--bitrate", "250000", "status"], "--bitrate: not for a positioner"),
@@ -393,3 +396,11 @@ def test_a_feed_file_that_is_complex_or_empty_is_one_line(capsys, tmp_path):
     assert "complex values" in fails(capsys, "feed", "--feed", f"file:{tmp_path / 'c.npy'},{tmp_path / 'ok.csv'}")
     assert "empty.csv: cannot be read" in fails(capsys, "feed", "--feed",
                                                 f"file:{tmp_path / 'empty.csv'},{tmp_path / 'ok.csv'}")
+
+
+def test_a_negative_number_in_exponent_form_is_a_value(capsys):
+    """argparse took `--az -1.5e1` for an option, and --az for a flag without its value."""
+    assert main(["table", "--az", "-1.5e1", "--json"]) == 0
+    exponent = capsys.readouterr().out
+    assert main(["table", "--az", "-15", "--json"]) == 0
+    assert exponent == capsys.readouterr().out

@@ -6,6 +6,7 @@ import argparse
 import io
 import math
 import os
+import re
 import sys
 import traceback
 
@@ -29,6 +30,9 @@ class Parser(argparse.ArgumentParser):
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.register("type", float, finite_float)  # subcommand parsers are Parsers too
+        # a negative number in any float form is a value, not an option: argparse's own pattern
+        # (-1, -1.5) took `--az -1.5e1` for a missing value (no public way to widen it)
+        self._negative_number_matcher = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message}; see {self.prog} --help\n")
@@ -50,7 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="rishw", description="RIS beam-tracking rig: model, plans, instruments.")
     parser.add_argument("--version", action="version", version=f"rishw {version()}")
     parser.add_argument("--quiet", action="store_true", help="log only warnings and errors")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    # not required here: argparse would name a missing COMMAND before an unknown option (`rishw --bogus`)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     surface_cmds.register(sub)
     simulate_cmd.register(sub)
     ris_cmd.register(sub)
@@ -74,7 +79,10 @@ def _drop_stdout() -> None:
 def main(argv: list[str] | None = None) -> int:
     from rishw import logs
 
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.error("give a COMMAND")
     logs.configure(level="warning" if args.quiet else "info")
     name = f"rishw {args.command}"
     empty = [k for k, v in vars(args).items() if v == "" or isinstance(v, list) and "" in v]
