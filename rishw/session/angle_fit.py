@@ -25,7 +25,8 @@ CHANGE_SAMPLES = 5  # at least this many of them (10 ms SYNC: half of them)
 CHANGE_BEFORE_S = 0.5  # and the line before them this long (a shorter one follows the drive's ripple)
 CHANGE_SHARE = 0.8  # this share of them further off the line through the ones before than
 CHANGE_SIGMAS = 5.0  # this many of its rms, and
-CHANGE_MIN_DEG = 0.002  # this (a count is 0.1 mdeg; the emulated 0.2% ripple 1 mdeg at 10 deg/s)
+CHANGE_MIN_DEG = 0.002  # this (a count is 0.1 mdeg; the emulated 0.2% ripple 1 mdeg at 10 deg/s),
+CHANGE_FIT = 0.2  # on a line of their own within this share of it (a jump among them: a quarter)
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,8 @@ class Line:
 
 
 class AngleFit:
+    """Fed by the turntable driver's receive thread (`add`), asked by one step loop (`line`)."""
+
     def __init__(self, speed_deg_s: float, window_s: float = 1.0, min_samples: int = 10,
                  tolerance: float = 0.02) -> None:
         self.speed_deg_s = speed_deg_s
@@ -79,41 +82,53 @@ class AngleFit:
             if self._cached[0] == self._added:
                 return self._cached[1]
             added = self._added
-            data = np.array(self._samples, dtype=float) if len(self._samples) >= self.min_samples else None
-        line = None if data is None else self._fit(data[:, 0], data[:, 1])
+            samples = list(self._samples) if len(self._samples) >= self.min_samples else None
+        line = None if samples is None else self._fit(np.array([s[0] for s in samples], dtype=np.int64),
+                                                      np.array([s[1] for s in samples], dtype=float))
         self._cached = (added, line)
         return line
 
     def _fit(self, t: np.ndarray, a: np.ndarray) -> Line | None:
-        """When the newest positions leave the line together, the table's speed changed (a load,
-        a drag): the window then starts again at them, so the line follows in a tenth of a
-        second, not in a whole window."""
-        recent = t >= t[-1] - CHANGE_S * 1e9
-        before = self._changed(t, a, recent)
-        if before is None:
+        """When the newest positions leave the line together, on a line of their own that meets
+        it, the table's speed changed (a load, a drag): the window then starts again where the
+        two lines meet, so the line follows in a tenth of a second, not in a whole window."""
+        since = self._changed(t, a)
+        if since is None:
             return robust_line(t, a)
-        since = int(t[recent][0])
         with self._lock:
             while self._samples and self._samples[0][0] < since:
                 self._samples.popleft()
         self.restarts += 1
-        line = robust_line(t[recent], a[recent])
-        log.info("the table's speed changed: the angle fit starts again", before_deg_s=round(before.velocity_deg_s, 4),
+        line = robust_line(t[t >= since], a[t >= since])
+        log.info("the table's speed changed: the angle fit starts again", since_ms=round(float(t[-1] - since) / 1e6, 1),
                  now_deg_s=None if line is None else round(line.velocity_deg_s, 4))
         return line
 
-    def _changed(self, t: np.ndarray, a: np.ndarray, recent: np.ndarray) -> Line | None:
-        """The line through the positions before the newest ones, if most of the newest left it
-        (a few do when their stamps came late under load; a change of speed takes them all)."""
+    def _changed(self, t: np.ndarray, a: np.ndarray) -> int | None:
+        """The instant the speed changed, if it did: most of the newest positions are off the
+        line through the ones before them, they lie on a line of their own, and that line meets
+        the old one within a tenth of a second before them. Stamps that came late under load
+        are not a change: a few of them leave the newest positions off any one line, a run of
+        them lies on a line beside the old one that never meets it."""
+        recent = t >= t[-1] - CHANGE_S * 1e9
         if recent.sum() < CHANGE_SAMPLES or t[-1] - t[0] < (CHANGE_S + CHANGE_BEFORE_S) * 1e9:
             return None
         before = robust_line(t[~recent], a[~recent])
         if before is None:
             return None
-        offsets = a[recent] - (before.angle_deg + before.velocity_deg_s * (t[recent] - before.ref_ns) / 1e9)
+        tr, ar = t[recent], a[recent]
+        offsets = ar - (before.angle_deg + before.velocity_deg_s * (tr - before.ref_ns) / 1e9)
         bound = max(CHANGE_SIGMAS * before.rms_deg, CHANGE_MIN_DEG)
-        share = max(np.sum(offsets > bound), np.sum(offsets < -bound)) / len(offsets)
-        return before if share >= CHANGE_SHARE else None
+        if max(np.sum(offsets > bound), np.sum(offsets < -bound)) < CHANGE_SHARE * len(offsets):
+            return None
+        x = (tr - tr[0]) / 1e9
+        slope, gap = _least_squares(x, offsets)  # the newest positions' own line, against the old
+        if np.sqrt(np.mean((offsets - slope * x - gap) ** 2)) > CHANGE_FIT * bound or slope == 0:
+            return None
+        meet_s = -gap / slope  # where it meets the old line, from the first of them
+        if not -CHANGE_S <= meet_s <= x[-1]:
+            return None
+        return int(tr[0] + meet_s * 1e9)
 
 
 def robust_line(t_ns: np.ndarray, angle_deg: np.ndarray, ref_ns: int | None = None) -> Line | None:
@@ -122,7 +137,7 @@ def robust_line(t_ns: np.ndarray, angle_deg: np.ndarray, ref_ns: int | None = No
     median slope between samples half the span apart and the median offset from it (a first
     least-squares line was bent by one such sample enough to throw out good ones)."""
     ref_ns = int(t_ns[-1]) if ref_ns is None else ref_ns
-    t = (np.asarray(t_ns, dtype=float) - ref_ns) / 1e9
+    t = (np.asarray(t_ns, dtype=np.int64) - ref_ns) / 1e9  # in whole ns first: exact after 104 days up
     a = np.asarray(angle_deg, dtype=float)
     half = len(t) // 2
     if half < 2:
