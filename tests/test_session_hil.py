@@ -98,7 +98,7 @@ def test_row_by_row_device_timed_against_the_truth(chamber, tmp_path):
 def test_a_prediction_that_moves_rebooks_what_is_pending(chamber, tmp_path):
     """A drag from 4 deg on slows the table by 1% (within the angle fit's tolerance): the crossings
     booked at the old speed come later by up to 3 ms (0.3 s ahead); the angle fit sees the newest
-    positions leave its line and starts again at them, what is pending is cancelled and booked
+    positions leave its line and starts again where they did, what is pending is cancelled and booked
     again, and the device latches each step once, at its last booking."""
     inst, backdoor = chamber
     backdoor.call("turntable_drag", speed_factor=0.99, from_deg=4.0)

@@ -3,8 +3,9 @@
 At constant velocity, angle against CLOCK_MONOTONIC is a line; a least-squares fit over the
 last `window_s` of the timestamped stream averages the encoder's steps and the drive's ripple,
 and is refitted with every sample, so each prediction uses the newest motion. A change of
-speed under the window (a load, friction) is told from noise by the newest tenth of a second
-leaving the line together; the window then starts again there.
+speed under the window (a load, friction) is told from noise and late stamps by the newest
+tenth of a second leaving the line on a line of their own that meets it; the window then
+starts again where the two lines meet.
 """
 
 from __future__ import annotations
