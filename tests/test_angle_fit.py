@@ -70,6 +70,7 @@ def test_a_slower_or_faster_table_restarts_the_fit_and_its_crossings_follow(fact
         errors = crossing_errors_mdeg(fit, stream(2.05, slower_from_s=1.4, factor=factor, seed=seed),
                                       np.arange(16.0, 20.0, 0.625))
         assert fit.restarts >= 1
+        assert abs(fit._samples[0][0] / 1e9 - 1.4) < 0.03, "restarted where the speed changed"
         assert errors.max() < 3.0, errors
         assert abs(fit.line().velocity_deg_s - factor * SPEED) < 0.002 * SPEED
 

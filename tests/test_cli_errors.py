@@ -355,7 +355,9 @@ def test_a_config_value_of_another_type_is_refused_not_coerced(capsys, tmp_path,
     (["powermeter", "--resource", "TCPIP::nohost.invalid::5025::SOCKET", "idn"], "cannot open it (could not connect"),
     (["powermeter", "--resource", "GPIB0::12::INSTR", "idn"], "GPIB0::12::INSTR: cannot open it"),  # was two lines
     (["--bogus"], "rishw: error: unrecognized arguments: --bogus"),  # was "required: COMMAND"
-    ([], "rishw: error: give a COMMAND"),
+    (["ris", "--bogus"], "rishw: error: unrecognized arguments: --bogus"),  # was "required: ACTION"
+    ([], "rishw: error: COMMAND missing; give one of table, feed,"),
+    (["runs"], "rishw runs: error: ACTION missing; give one of list, show, plot"),
     (["ris", "--port", "socket://127.0.0.1:99999", "info"], "give socket://HOST:PORT, the port from 1 to 65535"),
     (["turntable", "--can", "/dev/null", "--baud", "9600", "status"], "--baud: not for a CAN drive"),
     (["turntable", "--serial", "/dev/null", "--bitrate", "250000", "status"], "--bitrate: not for a positioner"),
@@ -404,3 +406,9 @@ def test_a_negative_number_in_exponent_form_is_a_value(capsys):
     exponent = capsys.readouterr().out
     assert main(["table", "--az", "-15", "--json"]) == 0
     assert exponent == capsys.readouterr().out
+
+
+def test_a_visa_backend_that_is_not_installed_is_named():
+    from rishw.drivers.powermeter import PowerMeter, PowerMeterError
+    with pytest.raises(PowerMeterError, match=r"cannot load the VISA backend '@nonexistent' \(.*\); install it"):
+        PowerMeter("TCPIP::127.0.0.1::9::SOCKET", backend="@nonexistent").open()

@@ -37,6 +37,23 @@ class Parser(argparse.ArgumentParser):
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message}; see {self.prog} --help\n")
 
+    def add_subparsers(self, **kwargs):
+        """Never required for argparse, checked by `check_chosen` instead: argparse names a
+        missing COMMAND or ACTION before an unknown option (`rishw --bogus`, `rishw ris --bogus`)."""
+        kwargs.pop("required", None)
+        self._chosen = super().add_subparsers(**kwargs)
+        return self._chosen
+
+    def check_chosen(self, args: argparse.Namespace) -> None:
+        """One line when a COMMAND, or a command's ACTION, was not given."""
+        parser = self
+        while getattr(parser, "_chosen", None) is not None:
+            chosen = parser._chosen
+            name = getattr(args, chosen.dest, None)
+            if name is None:
+                parser.error(f"{chosen.metavar} missing; give one of {', '.join(chosen.choices)}")
+            parser = chosen.choices[name]
+
 
 def version() -> str:
     from importlib.metadata import PackageNotFoundError, version as package_version
@@ -54,7 +71,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="rishw", description="RIS beam-tracking rig: model, plans, instruments.")
     parser.add_argument("--version", action="version", version=f"rishw {version()}")
     parser.add_argument("--quiet", action="store_true", help="log only warnings and errors")
-    # not required here: argparse would name a missing COMMAND before an unknown option (`rishw --bogus`)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     surface_cmds.register(sub)
     simulate_cmd.register(sub)
@@ -81,8 +97,7 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command is None:
-        parser.error("give a COMMAND")
+    parser.check_chosen(args)
     logs.configure(level="warning" if args.quiet else "info")
     name = f"rishw {args.command}"
     empty = [k for k, v in vars(args).items() if v == "" or isinstance(v, list) and "" in v]

@@ -16,7 +16,7 @@ def register(sub) -> None:
                                                   "([powermeter] resource)")
     p.add_argument("--freq", type=float, default=5.8e9, metavar="HZ", help="frequency correction (default 5.8e9)")
     p.add_argument("--config", metavar="FILE", help="a chamber config with [powermeter]")
-    actions = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    actions = p.add_subparsers(dest="action", metavar="ACTION")
     a = actions.add_parser("idn", help="the meter's identity (*IDN?)")
     a.add_argument("--json", action="store_true")
     a = actions.add_parser("read", help="one reading (READ?), in dBm")

@@ -14,7 +14,7 @@ def register(sub) -> None:
     p.add_argument("--port", metavar="URL", help="device path, pty, socket://HOST:PORT, spy://... ([ris] port)")
     p.add_argument("--baud", type=int, help="UART rate (default 115200, [ris] baud)")
     add_surface_flags(p)
-    actions = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    actions = p.add_subparsers(dest="action", metavar="ACTION")
     a = actions.add_parser("info", help="identity and capabilities")
     a.add_argument("--json", action="store_true")
     a = actions.add_parser("status", help="counters, staged rows, clock")

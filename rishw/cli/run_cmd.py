@@ -22,7 +22,7 @@ def register(sub) -> None:
     add_surface_flags(p)
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("runs", help="list, show or plot run directories")
-    actions = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    actions = p.add_subparsers(dest="action", metavar="ACTION")
     a = actions.add_parser("list", help="the runs under a folder, or a daemon's (--socket / --url)")
     a.add_argument("root", nargs="?", default="runs", metavar="DIR")
     a.add_argument("--json", action="store_true")

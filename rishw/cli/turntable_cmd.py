@@ -33,7 +33,7 @@ def register(sub) -> None:
     p.add_argument("--reset-fault", action="store_true",
                    help="clear a latched drive fault at open (logged with its code); without it a fault is an error")
     add_surface_flags(p)
-    actions = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    actions = p.add_subparsers(dest="action", metavar="ACTION")
     a = actions.add_parser("status", help="angle, velocity, state, fault (read only)")
     a.add_argument("--json", action="store_true")
     a = actions.add_parser("move", help="go to an angle and show the position until there")

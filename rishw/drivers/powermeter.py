@@ -80,9 +80,10 @@ class PowerMeter:
         except (ValueError, TypeError):
             raise PowerMeterError(f"power meter resource {self.resource!r} is not a VISA resource name; give e.g. "
                                   f"TCPIP::HOST::5025::SOCKET or USB0::0x2A8D::...::INSTR") from None
-        failed = "cannot open it"
+        failed, hint = f"cannot load the VISA backend {self.backend!r}", "install it, or give the backend \"@py\""
         try:
             self.rm = pyvisa.ResourceManager(self.backend)
+            failed, hint = "cannot open it", "check that it is on, the resource string and the network or cable"
             self.inst = self.rm.open_resource(self.resource, read_termination="\n", write_termination="\n",
                                               timeout=self.timeout_ms)
             failed = "no answer to *IDN?"
@@ -90,8 +91,7 @@ class PowerMeter:
         except Exception as exc:  # noqa: BLE001 - pyvisa-py raises a bare Exception for a host it cannot reach
             self.close()
             reason = " ".join(str(exc).split())  # one line: pyvisa-py's messages span several
-            raise PowerMeterError(f"power meter at {self.resource}: {failed} ({reason}); check that it "
-                                  f"is on, the resource string and the network or cable") from None
+            raise PowerMeterError(f"power meter at {self.resource}: {failed} ({reason}); {hint}") from None
         try:
             self.errors()  # start from an empty queue
         except BaseException:
