@@ -69,8 +69,8 @@ def make_plans(cfg, names, move: plans.Move, args) -> dict[str, plans.Plan]:
             for name in names}
 
 
-def run_plans(cfg, built: dict[str, plans.Plan], move: plans.Move, args, out: Path, log=print) -> dict[str, dict]:
-    model = cfg.transient if args.seed is None else dataclasses.replace(cfg.transient, seed=args.seed)
+def run_plans(cfg, built: dict[str, plans.Plan], model, move: plans.Move, args, out: Path,
+              log=print) -> dict[str, dict]:
     results, traces = {}, {}
     names = list(built)
     for name, plan in built.items():
@@ -107,10 +107,10 @@ def cmd_simulate(args) -> None:
         move = plans.Move(args.start, args.stop, args.duration, args.el)
     except ConfigError as exc:
         raise ConfigError(f"--from/--to/--el/--duration: {exc}") from None
-    if args.seed is not None:
-        dataclasses.replace(cfg.transient, seed=args.seed)  # checked before the folder exists
+    # the transient model with --seed, and every plan, checked before the folder exists
+    model = cfg.transient if args.seed is None else dataclasses.replace(cfg.transient, seed=args.seed)
     built = make_plans(cfg, names, move, args)
     out = output_dir(args.out)
     with writing("--out", out):
-        run_plans(cfg, built, move, args, out)
+        run_plans(cfg, built, model, move, args, out)
     print(f"results in {out.resolve()}")

@@ -40,6 +40,7 @@ class InstrumentMonitor:
         self.sections = sections
         self.on_change = on_change or (lambda name, state: None)
         self.lock = threading.Lock()
+        self._probed = threading.Condition(self.lock)  # told after each probe, and at close
         self.state = {n: {"connected": None, "identity": None, "last_error": None, "checked": None} for n in NAMES}
         self._failures = dict.fromkeys(NAMES, 0)
         self._due = dict.fromkeys(NAMES, 0.0)
@@ -56,6 +57,8 @@ class InstrumentMonitor:
     def close(self, timeout_s: float = 10.0) -> None:
         self._closed.set()
         self._wake.set()
+        with self._probed:
+            self._probed.notify_all()
         self._thread.join(timeout=timeout_s)  # a probe under way ends by its own timeouts (a daemon thread)
 
     def alive(self) -> bool:
@@ -80,13 +83,8 @@ class InstrumentMonitor:
     def check_now(self, timeout_s: float = 30.0) -> dict:
         """Probe every instrument now (not while a run holds them) and return the states."""
         self.resume()
-        deadline = time.monotonic() + timeout_s
         start = time.time()
-        while time.monotonic() < deadline:
-            with self.lock:
-                if all((s["checked"] or 0) >= start for s in self.state.values()):
-                    break
-            time.sleep(0.05)
+        self._wait_until(lambda: all((s["checked"] or 0) >= start for s in self.state.values()), timeout_s)
         return self.snapshot()
 
     def snapshot(self) -> dict:
@@ -96,14 +94,15 @@ class InstrumentMonitor:
     def missing(self, first_probe_s: float = 0.0) -> dict[str, str]:
         """The instruments not connected, once each has been probed (waiting up to
         first_probe_s for that: a session started just after the daemon is not refused for it)."""
-        deadline = time.monotonic() + first_probe_s
-        while time.monotonic() < deadline and not self._closed.is_set():
-            with self.lock:
-                if all(s["checked"] is not None for s in self.state.values()):
-                    break
-            time.sleep(0.05)
+        self._wait_until(lambda: all(s["checked"] is not None for s in self.state.values()), first_probe_s)
         with self.lock:
             return {n: s["last_error"] or "not checked yet" for n, s in self.state.items() if not s["connected"]}
+
+    def _wait_until(self, probed, timeout_s: float) -> None:
+        """Until probed() holds (asked under the lock, after each probe), the monitor closes, or
+        timeout_s passes."""
+        with self._probed:
+            self._probed.wait_for(lambda: self._closed.is_set() or probed(), timeout_s)
 
     def _loop(self) -> None:
         while not self._closed.is_set():
@@ -132,6 +131,7 @@ class InstrumentMonitor:
         with self.lock:
             state = self.state[name]
             state.update(found, connected=error is None, last_error=error, checked=time.time())
+            self._probed.notify_all()
             if error is None:
                 self._failures[name] = 0
                 self._due[name] = time.monotonic() + RECHECK_S
