@@ -7,8 +7,10 @@ milliseconds, seldom both at once); both get every step. The first awake for a s
 spins to its instant and writes it; the other wakes TAKEOVER_NS after the instant and writes it
 if it is still unwritten (its claimer woke and then was not run). Every write happens under one
 lock and moves the shared `next` on (`Shared`), so each step is written once and in order, by
-whichever process: one that finds earlier steps unwritten writes them first. Each receives the
-steps ahead over a pipe as JSON lines `{"k", "deadline_ns", "frame"}` (a step sent again
+whichever process: one that finds earlier steps unwritten writes them first. A claimer stopped
+while it holds the lock cannot be covered, so it takes it only LOCK_AHEAD_NS before the write,
+and keeps the kernel's lock path warm while it spins, so that the lock is cheap when taken.
+Each receives the steps ahead over a pipe as JSON lines `{"k", "deadline_ns", "frame"}` (a step sent again
 replaces its deadline; `{"end": true}` ends it), sleeps to each deadline less SPIN_S, spins the
 rest (bounded: never more than SPIN_S under SCHED_FIFO), and writes the frame with one
 os.write, `lead_ns` early (the frame's wire time and the device's processing, so the latch, not
@@ -41,8 +43,9 @@ import time
 from dataclasses import dataclass
 
 SPIN_S = 0.001
-LOCK_AHEAD_NS = 50_000  # the claimer takes the lock this long before its write
-TAKEOVER_NS = 100_000  # a step still unwritten this long after its instant: the twin writes it
+LOCK_AHEAD_NS = 30_000  # the claimer takes the lock this long before its write
+WARM_STOP_NS = 200_000  # and keeps the lock's path warm until this long before that (Shared.warm)
+TAKEOVER_NS = 40_000  # a step still unwritten this long after its instant: the twin writes it
 
 
 def _realtime(cpu: int) -> list[str]:
@@ -104,14 +107,23 @@ class Shared:
     def __init__(self, fd: int) -> None:
         self.fd = fd
         self.mem = mmap.mmap(fd, 0)
+        self.warm_byte = 1 + os.getpid()  # a byte of its own: the twin never holds it
 
     @contextlib.contextmanager
     def locked(self):
-        fcntl.lockf(self.fd, fcntl.LOCK_EX)
+        fcntl.lockf(self.fd, fcntl.LOCK_EX, 1)  # byte 0: the lock
         try:
             yield
         finally:
-            fcntl.lockf(self.fd, fcntl.LOCK_UN)
+            fcntl.lockf(self.fd, fcntl.LOCK_UN, 1)
+
+    def warm(self) -> None:
+        """Lock and unlock a byte no other process locks: the kernel's lock path, cold after a
+        sleep (20-25 us median here after 60 ms idle), then takes 3-5 us when the lock is taken.
+        Now and then a call takes 50-150 us, so the warming stops WARM_STOP_NS before the lock."""
+        with contextlib.suppress(OSError):
+            fcntl.lockf(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB, 1, self.warm_byte)
+            fcntl.lockf(self.fd, fcntl.LOCK_UN, 1, self.warm_byte)
 
     @property
     def next(self) -> int:  # under the lock
@@ -150,7 +162,9 @@ class StepWriter:
             if next_k > k or not step.mine:
                 self._forget(next_k)  # written already, or the twin's: watch it
                 return
-            while time.monotonic_ns() < step.at_ns - LOCK_AHEAD_NS:  # at most SPIN_S
+            while time.monotonic_ns() < step.at_ns - LOCK_AHEAD_NS - WARM_STOP_NS:  # at most SPIN_S
+                self.shared.warm()
+            while time.monotonic_ns() < step.at_ns - LOCK_AHEAD_NS:
                 pass
         replies = []
         with self.shared.locked():  # taken LOCK_AHEAD_NS early: its cost stays off the write
