@@ -115,6 +115,43 @@ class RunWriter:
         self._flusher.join(timeout=1)
 
 
+def _of(*types):
+    return lambda v: isinstance(v, types) and not isinstance(v, bool)
+
+
+def _percentiles(v) -> bool:
+    return v is None or isinstance(v, dict) and all(_of(int, float)(v.get(k)) for k in ("p50", "p99", "max"))
+
+
+_NUMBER, _NUMBER_OR_NONE, _INT_OR_NONE = _of(int, float), _of(int, float, type(None)), _of(int, type(None))
+# What the readers of a run (`runs list|show|plot`, the daemon, an unfinished run's rebuilt
+# samples) take from its files: a record without a field, or with a value of another type, is
+# said as damaged by file and line here, not as an error somewhere in a reader.
+FIELDS = {
+    "samples": {"t_ns": _of(int), "dbm": _NUMBER, "angle_deg": _NUMBER_OR_NONE, "sim_dbm": _NUMBER_OR_NONE},
+    "steps": {"index": _of(int), "latched_ns": _INT_OR_NONE, "angle_at_switch_deg": _NUMBER_OR_NONE},
+    "position": {"t_ns": _of(int), "angle_deg": _NUMBER},
+    "readings": {"dbm": lambda v: isinstance(v, list) and all(map(_NUMBER, v)), "period_s": _NUMBER,
+                 "burst": _of(int)},
+    "summary": {"plan": _of(str), "sync": _of(str), "timing": _of(str), "ended": _of(str), "steps": _of(int),
+                "steps_latched": _of(int), "late_steps": _of(int), "latch_error_us": _percentiles,
+                "angle_error_deg": _percentiles, "samples": _of(int), "sample_rate_hz": _NUMBER_OR_NONE,
+                "lost_samples": _of(int), "worst_level_dbm": _NUMBER_OR_NONE, "worst_level_db": _NUMBER_OR_NONE,
+                "collapse_events": _of(int), "median_abs_error_db": _NUMBER_OR_NONE,
+                "steps_detail": lambda v: isinstance(v, list) and all(isinstance(s, dict) for s in v)},
+}
+
+
+def check_fields(record: dict, kind: str, where: str) -> dict:
+    """The record, if it holds what a reader of `kind` takes; otherwise an error naming where."""
+    for key, ok in FIELDS.get(kind, {}).items():
+        if key not in record or not ok(record[key]):
+            what = "lacks" if key not in record else f"has {str(record[key])[:40]!r} for"
+            raise RishwError(f"{where}: damaged or of another version: it {what} {key!r}; "
+                             f"the run's other files still hold their records")
+    return record
+
+
 def read_stream(path: Path, stream: str) -> list[dict]:
     """Every complete line of a stream (a line cut by a crash is left out)."""
     records = []
@@ -136,7 +173,7 @@ def read_stream(path: Path, stream: str) -> list[dict]:
             raise RishwError(f"{file} line {number}: damaged, not JSON") from None
         if not isinstance(record, dict):
             raise RishwError(f"{file} line {number}: damaged, not a JSON object")
-        records.append(record)
+        records.append(check_fields(record, stream, f"{file} line {number}"))
     return records
 
 
@@ -149,6 +186,8 @@ def read_run(path: Path) -> dict:
     for name in ("summary", "metadata", "chamber"):
         run[name] = _read_json(path / f"{name}.json")
     run["finished"] = run["summary"] is not None
+    for number, step in enumerate((run["summary"] or {}).get("steps_detail", []), 1):
+        check_fields(step, "steps", f"{path / 'summary.json'} steps_detail[{number - 1}]")
     streams = run["streams"]
     run["samples_rebuilt"] = not run["finished"] and not streams["samples"] and bool(streams["readings"])
     if run["samples_rebuilt"]:
@@ -170,7 +209,7 @@ def _read_json(file: Path):
         raise RishwError(f"{file}: cannot be read ({os_error_text(exc)})") from None
     if not isinstance(data, dict):
         raise RishwError(f"{file}: damaged, not a JSON object; the run's .jsonl streams still hold its records")
-    return data
+    return check_fields(data, file.stem, str(file))
 
 
 def list_runs(root: Path) -> list[dict]:

@@ -322,11 +322,16 @@ def test_run_needs_a_session_and_a_chamber(capsys, tmp_path):
 
 @pytest.mark.parametrize("files, needle", [
     ({"summary.json": "[]"}, "summary.json: damaged, not a JSON object"),
-    ({"summary.json": "{}"}, "a run file is damaged or of another version (KeyError: 'plan')"),
+    ({"summary.json": "{}"}, "summary.json: damaged or of another version: it lacks 'plan'"),
+    ({"summary.json": '{"plan": 5}'}, "summary.json: damaged or of another version: it has '5' for 'plan'"),
+    ({"samples.jsonl": '{"t_ns": 1, "dbm": "x", "angle_deg": null, "sim_dbm": null}\n'},
+     "samples.jsonl line 1: damaged or of another version: it has 'x' for 'dbm'"),
+    ({"steps.jsonl": '{"index": 0, "latched_ns": 1.5, "angle_at_switch_deg": null}\n'},
+     "steps.jsonl line 1: damaged or of another version: it has '1.5' for 'latched_ns'"),
     ({"events.jsonl": '5\n{"event": "run ended"}\n'}, "events.jsonl line 1: damaged, not a JSON object"),
     ({"events.jsonl": '{"a": 1}\n{bad\n{"b": 2}\n'}, "events.jsonl line 2: damaged, not JSON"),
     ({"events.jsonl": b"\xff\xfe"}, "events.jsonl: damaged, not UTF-8"),
-    ({"readings.jsonl": '{"x": 1}\n'}, "a run file is damaged or of another version (KeyError"),
+    ({"readings.jsonl": '{"x": 1}\n'}, "readings.jsonl line 1: damaged or of another version: it lacks 'dbm'"),
 ])
 def test_a_run_whose_files_are_damaged_is_said_in_one_line(capsys, tmp_path, files, needle):
     run = tmp_path / "a"

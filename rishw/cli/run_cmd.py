@@ -137,12 +137,7 @@ class Progress:
 def cmd_runs(args) -> int:
     if args.action in ("list", "show") and (args.socket or args.url):
         return _daemon_runs(args)
-    try:
-        return _local_runs(args)
-    except (KeyError, TypeError, ValueError, AttributeError) as exc:  # a file of the run lacks what it should hold
-        where = args.root if args.action == "list" else args.path
-        raise RishwError(f"{where}: a run file is damaged or of another version ({type(exc).__name__}: {exc}); "
-                         f"its .jsonl streams hold the records") from None
+    return _local_runs(args)  # store.read_run checks what is read below (store.FIELDS)
 
 
 def _local_runs(args) -> int:
