@@ -21,23 +21,30 @@ class Interrupted(KeyboardInterrupt):
         self.signum = signum
         self.signal_name = "emergency stop" if signum == ESTOP else signal.Signals(signum).name
         super().__init__(self.signal_name)
+        self.stopped = "nothing had moved"  # what the turntable did, once its driver closed (session.chamber)
+
+    @property
+    def ended(self) -> str:
+        """Why a run ended, for its summary: a Ctrl-C (and the daemon's abort, the same SIGINT) aborts."""
+        return "aborted" if self.signum == signal.SIGINT else self.signal_name
 
     @property
     def exit_code(self) -> int:
         return 128 + self.signum
 
 
-_state = {"stopping": 0, "estop": False}
+_state = {"stopping": [], "estop": False}
 
 
 @contextmanager
-def stopping():
-    """Within the block (the end of a run: its stop, its cancel, its record), no signal raises."""
-    _state["stopping"] += 1
+def stopping(doing: str = "stopping the turntable"):
+    """Within the block (the end of a run: its stop, its cancel, its record; the instruments
+    closed), no signal raises; one that comes is told what is still being done."""
+    _state["stopping"].append(doing)
     try:
         yield
     finally:
-        _state["stopping"] -= 1
+        _state["stopping"].pop()
 
 
 def estop_asked() -> bool:
@@ -56,8 +63,8 @@ def signals_raise(signals=SIGNALS):
         _state["estop"] = _state["estop"] or signum == ESTOP
         if raised or _state["stopping"]:
             try:
-                print(f"{signal.Signals(signum).name}{' again' if raised else ''}: still stopping the turntable",
-                      file=sys.stderr)
+                doing = _state["stopping"][-1] if _state["stopping"] else "stopping the turntable"
+                print(f"{signal.Signals(signum).name}{' again' if raised else ''}: still {doing}", file=sys.stderr)
             except (OSError, ValueError):
                 pass  # a hung-up terminal
             return

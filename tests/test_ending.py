@@ -72,6 +72,39 @@ def test_a_signal_while_stopping_does_not_raise_and_an_emergency_stop_is_remembe
             pytest.fail("not raised")
 
 
+def test_a_signal_as_the_instruments_close_does_not_turn_a_run_into_an_abort(monkeypatch, capsys):
+    """After a run, its instruments close (the turntable stopped again, the emulator ended): a
+    Ctrl-C then is said, not raised (it made a finished run exit 130 "run aborted"). An abort
+    during the run learns whether the turntable stopped as they closed."""
+    import types
+
+    import rishw.session as session
+
+    class Instruments:
+        turntable = types.SimpleNamespace(stopped_on_exit=True)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)  # the handler runs here, as the turntable's stop waits
+            self.closed = True
+
+    monkeypatch.setattr(session, "sections_of", lambda cfg: {})
+    monkeypatch.setattr(session, "connect", lambda sections: Instruments())
+    with signals_raise(signals=(signal.SIGINT,)):
+        with session.chamber(None) as (inst, _, _):
+            pass
+        assert inst.closed
+        assert "SIGINT: still closing the instruments" in capsys.readouterr().err
+        with pytest.raises(Interrupted) as raised:
+            with session.chamber(None) as (inst, _, _):
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(5)
+    assert inst.closed and raised.value.stopped == "turntable stopped"
+
+
 def test_an_emergency_stop_while_a_session_starts_has_no_process_to_signal(tmp_path):
     queue = SessionQueue()
     worker = Worker(queue, EventHub(), None, tmp_path / "chamber.toml", tmp_path, tmp_path)

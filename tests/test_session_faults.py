@@ -76,7 +76,7 @@ def test_a_signal_mid_run_stops_the_table_and_ends_the_run(chamber, sig):
     assert f"{signal.Signals(sig).name}: run aborted, turntable stopped" in err
     assert "Traceback" not in err
     run = _the_run(runs)
-    assert run["finished"] and run["summary"]["ended"] == signal.Signals(sig).name
+    assert run["finished"] and run["summary"]["ended"] == ("aborted" if sig == signal.SIGINT else "SIGTERM")
     assert any(e.get("event") == "run ended" for e in run["streams"]["events"])
     assert backdoor.call("state")["queue_len"] == 0, "pending timed latches cancelled"
 
@@ -139,6 +139,39 @@ def test_a_few_lost_can_frames_mid_run_are_survived(chamber):
     summary = _the_run(runs)["summary"]
     assert summary["ended"] == "done" and summary["steps_latched"] == summary["steps"]
     assert summary["angle_error_deg"]["max"] < 0.1, summary["angle_error_deg"]
+
+
+def test_a_terminal_ctrl_c_to_the_whole_group_still_lets_the_run_stop_the_table(tmp_path):
+    """A terminal's Ctrl-C goes to every process of its foreground group: the emulated chamber of
+    --emulated and the step processes must not end with it (the chamber did: the run could not
+    stop the table and said "turntable could not be stopped: stop it by hand")."""
+    import queue
+    import threading
+
+    session, runs = tmp_path / "s.toml", tmp_path / "runs"
+    session.write_text(SESSION + 'timing = "host"\n')  # its step processes are in the group too
+    proc = subprocess.Popen([sys.executable, "-m", "rishw", "run", str(session), "--emulated", "--out", str(runs)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(line) for line in proc.stderr] + [lines.put("")], daemon=True).start()
+    said, deadline = [], time.monotonic() + 90
+    while not any("rotation started" in line for line in said):
+        said.append(lines.get(timeout=max(0.1, deadline - time.monotonic())))
+        assert said[-1], "".join(said)
+    time.sleep(0.3)  # a few steps in
+    os.killpg(proc.pid, signal.SIGINT)
+    proc.wait(timeout=60)
+    while said[-1]:
+        said.append(lines.get(timeout=10))
+    err = "".join(said)
+    assert proc.returncode == 128 + signal.SIGINT, err
+    assert "SIGINT: run aborted, turntable stopped" in err and "Traceback" not in err, err
+    run = _the_run(runs)
+    assert run["summary"]["ended"] == "aborted"
+    events = run["streams"]["events"]
+    assert [e["why"] for e in events if e.get("event") == "turntable stopped" and "why" in e] == ["aborted"]
+    assert not any(e.get("level") in ("error", "critical") for e in events), [e for e in events if e.get("level")
+                                                                               in ("error", "critical")]
 
 
 def _children(pid: int, needle: str) -> list[int]:

@@ -29,7 +29,7 @@ def cmd_demo(args) -> int:
             with Progress("demo") as progress:
                 demo.run(cfg, out, print, progress.update, emulator_args)
         except Interrupted as exc:
-            print(f"rishw demo: {exc.signal_name}: stopped, turntable stopped", file=sys.stderr)
+            print(f"rishw demo: {exc.signal_name}: stopped, {exc.stopped}", file=sys.stderr)
             return exc.exit_code
     print(f"results in {out.resolve()}")
     return 0

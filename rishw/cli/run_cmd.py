@@ -58,7 +58,6 @@ def cmd_run(args) -> int:
     cfg = load_config(args)
     raise_thread_priority(why="rishw run")  # before the drivers' threads, which inherit it
     emulator_args = surface_args(args)
-    inst = None
     with signals_raise(SIGNALS + (ESTOP,)):
         try:
             with session.chamber(cfg, args.emulated, emulator_args) as (inst, sections, _):
@@ -66,9 +65,7 @@ def cmd_run(args) -> int:
                 with Progress(spec.name) as progress:
                     result = session.run(spec, cfg, inst, root, sections, progress.update)
         except Interrupted as exc:
-            stopped = ("nothing had moved" if inst is None else "turntable stopped" if inst.turntable.stopped_on_exit
-                       else "turntable NOT confirmed stopped: check it")
-            print(f"rishw run: {exc.signal_name}: run aborted, {stopped}", file=sys.stderr)
+            print(f"rishw run: {exc.signal_name}: run aborted, {exc.stopped}", file=sys.stderr)
             return exc.exit_code
     if args.json:
         print_json({"path": str(result.path)} | {k: v for k, v in result.summary.items() if k != "steps_detail"})

@@ -25,8 +25,11 @@ def _pump(stream, into) -> None:
 
 @contextmanager
 def emulator(*args: str, timeout: float = 30.0, start_timeout: float = 60.0):
+    # a session of its own: a terminal's Ctrl-C goes to the whole process group, and the chamber
+    # must outlive it to let the run stop the turntable; it ends when told (below)
     proc = subprocess.Popen([sys.executable, "-m", "rishw", "emulate", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                            start_new_session=True)
     stderr: list[str] = []
     lines: queue.Queue = queue.Queue()
     threading.Thread(target=_pump, args=(proc.stderr, stderr.append), daemon=True).start()

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
+from rishw import interrupts
 from rishw.session.instruments import Instruments, connect, emulated_sections, sections_from_endpoints, sections_of
 from rishw.session.run import Run, RunResult
 from rishw.session.spec import SessionSpec, load, presets
@@ -13,18 +14,33 @@ from rishw.session.spec import SessionSpec, load, presets
 @contextmanager
 def chamber(cfg, emulated: bool = False, emulator_args: tuple[str, ...] = ()):
     """(instruments, chamber sections, emulator endpoints or None): the chamber config's
-    instruments, or those of an emulated chamber started for the purpose (its own process)."""
-    if not emulated:
-        sections = sections_of(cfg)
-        with connect(sections) as inst:
-            yield inst, sections, None
-        return
-    from rishw.emulators.process import emulator
+    instruments, or those of an emulated chamber started for the purpose (its own process).
+    Their closing (the turntable stopped again, the emulator ended) is not cut short by a
+    signal; an Interrupted that ends the block learns whether the turntable stopped."""
+    with ExitStack() as stack:
+        endpoints = None
+        if emulated:
+            from rishw.emulators.process import emulator
 
-    with emulator(*emulator_args) as (endpoints, _):
-        sections = emulated_sections(endpoints, cfg)
-        with connect(sections) as inst:
+            endpoints, _ = stack.enter_context(emulator(*emulator_args))
+            sections = emulated_sections(endpoints, cfg)
+        else:
+            sections = sections_of(cfg)
+        inst = stack.enter_context(connect(sections))
+        try:
             yield inst, sections, endpoints
+        except interrupts.Interrupted as exc:
+            _close(stack)
+            exc.stopped = ("turntable stopped" if inst.turntable.stopped_on_exit
+                           else "turntable NOT confirmed stopped: check it")
+            raise
+        finally:
+            _close(stack)
+
+
+def _close(stack: ExitStack) -> None:
+    with interrupts.stopping("closing the instruments"):
+        stack.close()
 
 
 def run(spec: SessionSpec, cfg, inst: Instruments, runs_root: Path, sections: dict | None = None,

@@ -114,7 +114,8 @@ class HostTimedSteps(TimedSteps):
                 try:
                     self._procs.append(subprocess.Popen(
                         [sys.executable, "-m", "rishw.realtime.step_process", str(fd), str(cmd_r), str(rep_w),
-                         str(shared), str(cpu)], pass_fds=(fd, cmd_r, rep_w, shared), env=env))
+                         str(shared), str(cpu)], pass_fds=(fd, cmd_r, rep_w, shared), env=env,
+                        start_new_session=True))  # a terminal's Ctrl-C is the session's to handle
                 finally:
                     os.close(cmd_r)
         finally:

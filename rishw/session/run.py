@@ -36,13 +36,15 @@ from rishw.session.host_timing import HostTimedSteps, step_cpus
 from rishw.session.instruments import Instruments
 from rishw.session.spec import SessionSpec
 from rishw.session.steps import StepRecord, SwitchLog, step_records
-from rishw.session.finalize import finalize_apart
+from rishw.session.finalize import TIMEOUT_S as FINALIZE_TIMEOUT_S, finalize_apart
 from rishw.store import RunWriter, read_stream
 
 log = structlog.get_logger("rishw.session")
 
 MOVE_TIMEOUT_S = 120.0
 STALL_S = 1.0  # below half the run's speed this long after the start: the table stopped turning
+OFF_SPEED_S = 0.5  # past from_deg, off the run's speed by more than the angle fit takes this long: a fault
+OVERRUN_S = 0.5  # steps still to switch this long past to_deg + postroll_deg: the run went wrong
 UNCONFIRMED = "turntable stop NOT confirmed: check it"
 END_STEPS_S = 10.0  # the step processes killed, CANCEL_SCHEDULE through the RIS link's retries
 BURST_S = 0.05  # a FETC? about this often: the live display, the run files as they come
@@ -93,7 +95,7 @@ class Run:
             self._kickoff()
             self._complete(fit)
         except Interrupted as exc:
-            ended = exc.signal_name
+            ended = exc.ended
             raise
         except KeyboardInterrupt:
             ended = "aborted"
@@ -292,7 +294,9 @@ class Run:
                 logs.remove_sink(sink)
             self.writer.close()
         title = f"{self.spec.name}: {self.spec.plan}, {self.spec.sync}-synchronised, {self.spec.timing} timing ({ended})"
-        failed = finalize_apart(self.writer.path, self.cfg.link.offset_db(self.cfg.surface), title)
+        with interrupts.stopping(f"writing level.png and run.h5 (at most {FINALIZE_TIMEOUT_S:g} s; the run's "
+                                 f"files are complete)"):
+            failed = finalize_apart(self.writer.path, self.cfg.link.offset_db(self.cfg.surface), title)
         if failed:  # the JSON files hold everything already
             log.error("level.png and run.h5 not written", error=failed)
         return RunResult(self.writer.path, summary)
