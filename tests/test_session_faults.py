@@ -103,7 +103,8 @@ def test_kill_9_mid_run_the_drive_stops_itself_and_the_run_stays_readable(chambe
 
 
 @pytest.mark.parametrize("fault, named", [("ris_unplugged", "RIS controller"), ("powermeter_dropped", "power meter"),
-                                          ("drive_fault", "drive fault during the run"), ("can_silent", "CiA 402 drive")])
+                                          ("drive_fault", "drive fault during the run"), ("can_silent", "CiA 402 drive"),
+                                          ("off_speed", "not at the run's 5 deg/s")])
 def test_an_instrument_fault_mid_run_ends_it_with_the_table_stopped(chamber, fault, named):
     config, session, backdoor, runs = chamber
     proc = _start(config, session, runs)
@@ -114,16 +115,35 @@ def test_an_instrument_fault_mid_run_ends_it_with_the_table_stopped(chamber, fau
         backdoor.call("powermeter_disconnect")
     elif fault == "can_silent":  # no CAN frame reaches the host for longer than the link is trusted
         backdoor.call("can_faults", silence_s=1.5)
+    elif fault == "off_speed":  # 10 % slow from 1 deg on: no step can be timed, the run ends at once
+        backdoor.call("turntable_drag", speed_factor=0.9, from_deg=1.0)
     else:
         backdoor.call("turntable_fault", reason="injected drive fault")
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 2, err
     assert "Traceback" not in err
     assert not backdoor.call("turntable")["moving"]
+    assert backdoor.call("turntable")["position_deg"] < 10.0, "stopped before the run's end, not after a timeout"
     run = _the_run(runs)
     ended = run["summary"]["ended"]
     assert run["finished"] and ended.startswith("fault: ") and named in ended, ended
     assert any(e.get("event") == "run ended" and e.get("ended") == ended for e in run["streams"]["events"])
+
+
+def test_a_speed_a_preset_positioner_cannot_turn_at_is_refused_before_anything_moves(tmp_path):
+    """A serial positioner turns only at its presets (S1 .. S8): a run at 7 deg/s would turn at
+    5 and no step could be timed by its angle (it turned on to a timeout, and blamed the RIS link)."""
+    from rishw.session.instruments import sections_from_endpoints, to_toml
+
+    config, session, runs = tmp_path / "chamber.toml", tmp_path / "fast.toml", tmp_path / "runs"
+    with emulator() as (ep, _), BackdoorClient(ep["backdoor"]) as backdoor:
+        config.write_text(to_toml(sections_from_endpoints(ep, turntable="serial")))
+        session.write_text(SESSION.replace("speed_deg_s = 5.0", "speed_deg_s = 7.0"))
+        at_deg = backdoor.call("turntable")["position_deg"]
+        _, err = _start(config, session, runs).communicate(timeout=60)
+        assert "session speed_deg_s = 7: positioner at" in err and "give one of them; nothing moved" in err, err
+        assert "Traceback" not in err
+        assert backdoor.call("turntable")["position_deg"] == at_deg
 
 
 def test_a_few_lost_can_frames_mid_run_are_survived(chamber):

@@ -71,6 +71,7 @@ class Run:
         self._acq = None
         self._acq_error: Exception | None = None
         self._slow_since: float | None = None
+        self._off_speed_since: float | None = None
         self._host_steps: HostTimedSteps | None = None
 
     # ------------------------------------------------------------------ the whole run
@@ -113,6 +114,10 @@ class Run:
     def _check(self):
         spec, tt, info = self.spec, self.turntable, self.inst.ris.info
         spec.check_motion(tt.min_deg, tt.max_deg, tt.max_speed_deg_s)
+        if tt.speed_presets and not any(abs(spec.speed_deg_s - p) < 1e-9 for p in tt.speed_presets):
+            raise ConfigError(f"session speed_deg_s = {spec.speed_deg_s:g}: {tt.name} turns only at its speed presets "
+                              f"({', '.join(f'{p:g}' for p in tt.speed_presets)} deg/s); give one of them; "
+                              f"nothing moved")
         geometry = self.cfg.surface.geometry
         shape, bits = (self.given_plan.shape, self.given_plan.bits) if self.given_plan else (geometry.shape, geometry.bits)
         if shape != (info.rows, info.cols) or bits != info.bits:  # before the plan: its errors would mislead
@@ -192,24 +197,31 @@ class Run:
         log.info("final table verified", crc=f"0x{crc:04x}")
 
     def check(self) -> None:
-        """Called by the step loops: a dead link, a drive fault, a failed acquisition or a table
-        that stopped turning ends the run at once, not when the steps time out. (And the steps
+        """Called by the step loops while steps remain: a dead link, a drive fault, a failed
+        acquisition, a table that stopped turning, turns at another speed than the run's or went
+        past the run's end ends the run at once, not when the steps time out. (And the steps
         latched a moment ago go to disk.)"""
         self._switches.write_ready()
-        sample = self.turntable.latest()
+        sample, spec, name = self.turntable.latest(), self.spec, self.turntable.name
         fault = self.turntable.fault()
         if fault:
-            raise TurntableFault(f"{self.turntable.name}: drive fault during the run: {fault}")
+            raise TurntableFault(f"{name}: drive fault during the run: {fault}")
         if self._acq_error is not None:
             raise self._acq_error
-        if sample.velocity_deg_s is not None and sample.velocity_deg_s < 0.5 * self.spec.speed_deg_s:
-            self._slow_since = self._slow_since or time.monotonic()
-            if time.monotonic() - self._slow_since > STALL_S:
-                raise TurntableError(f"{self.turntable.name}: the table stopped turning at {sample.angle_deg:.3f} deg "
-                                     f"during the run (soft limits {self.turntable.min_deg:g} .. "
-                                     f"{self.turntable.max_deg:g} deg)")
-        else:
-            self._slow_since = None
+        now, v = time.monotonic(), sample.velocity_deg_s
+        self._slow_since = (self._slow_since or now) if v is not None and v < 0.5 * spec.speed_deg_s else None
+        if self._slow_since is not None and now - self._slow_since > STALL_S:
+            raise TurntableError(f"{name}: the table stopped turning at {sample.angle_deg:.3f} deg during the run "
+                                 f"(soft limits {self.turntable.min_deg:g} .. {self.turntable.max_deg:g} deg)")
+        off = v is not None and abs(v - spec.speed_deg_s) > self._fit.tolerance * spec.speed_deg_s
+        self._off_speed_since = (self._off_speed_since or now) if off and sample.angle_deg >= spec.from_deg else None
+        if self._off_speed_since is not None and now - self._off_speed_since > OFF_SPEED_S:
+            raise TurntableError(f"{name}: the table turns at {v:.4g} deg/s, not at the run's {spec.speed_deg_s:g} "
+                                 f"deg/s (more than {self._fit.tolerance:.0%} off: no step can be timed by its "
+                                 f"angle); check the drive's speed")
+        if sample.angle_deg > spec.to_deg + spec.postroll_deg + OVERRUN_S * spec.speed_deg_s:
+            raise RishwError(f"the table passed the run's end ({spec.to_deg + spec.postroll_deg:g} deg) at "
+                             f"{sample.angle_deg:.3f} deg with steps still to switch; check the RIS link")
 
     # ------------------------------------------------------------------ streams
     def _position_listener(self, fit: AngleFit):

@@ -181,6 +181,7 @@ class Turntable(ABC):
             self.close()
 
     stopped_on_exit = False
+    speed_presets: tuple[float, ...] | None = None  # the only speeds it turns at, if it has presets
 
     def stop_safely(self) -> bool:
         """stop(), or quick_stop() if that fails; never raises. True if the stop was confirmed."""
