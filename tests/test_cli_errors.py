@@ -269,6 +269,7 @@ def test_a_bug_is_one_line_and_the_traceback_only_on_request(capsys, monkeypatch
     ('speed_deg_s = 0.0001\n', "session speed_deg_s = 0.0001: the move from 0 to 10 deg would take 1e+05 s"),
     ('plan = "direct"\nsteps = 8\n', "steps = 8: the direct plan has none"),
     ('plan = "row-by-row"\nflips = 8\n', "flips = 8: the row-by-row plan has none"),
+    ('clock_history_s = 120\n', "session clock_history_s = 120: must be from 0 to 55"),
 ])
 def test_bad_session_files_name_the_key_and_nothing_moves(capsys, tmp_path, text, needle):
     session = tmp_path / "bad.toml"

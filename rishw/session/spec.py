@@ -15,7 +15,10 @@ from importlib import resources
 from pathlib import Path
 
 from rishw import plans
+from rishw.drivers.ris import CLOCK_WINDOW_S
 from rishw.errors import ConfigError
+
+MAX_CLOCK_HISTORY_S = CLOCK_WINDOW_S - 5.0
 
 SYNCS = ("angle", "time")
 TIMINGS = ("device", "host")
@@ -67,7 +70,7 @@ class SessionSpec:
             raise ConfigError("session preroll_deg = 0: give a run-up (> 0 deg, default 5), so the table turns at "
                               "constant speed when it reaches from_deg")
         number("postroll_deg", 0, 90)
-        number("clock_history_s", 0, 600)
+        number("clock_history_s", 0, MAX_CLOCK_HISTORY_S)  # the fit keeps 60 s: more is never reached
         number("aperture_s", 1e-4, 1.0)
         for key in ("steps", "flips"):
             value = getattr(self, key)
