@@ -111,10 +111,12 @@ class Progress:
 
     def _draw(self) -> None:
         if sys.stderr.isatty():
+            from rich.console import Console
             from rich.live import Live
             from rich.text import Text
 
-            with Live(Text(self.text()), refresh_per_second=10, transient=False) as live:
+            # on stderr, as the plain lines: stdout is the summary's (`--json > FILE`)
+            with Live(Text(self.text()), console=Console(stderr=True), refresh_per_second=10, transient=False) as live:
                 while not self._stop.wait(0.1):
                     live.update(Text(self.text()))
                 live.update(Text(self.text()))
@@ -168,7 +170,7 @@ def _local_runs(args) -> int:
     import numpy as np
 
     offset = np.array([s["dbm"] - (s["sim_dbm"] if s["sim_dbm"] is not None else np.nan) for s in samples])
-    data = {"t_ns": np.array([s["t_ns"] for s in samples]), "angle_deg": np.array([s["angle_deg"] or np.nan for s in samples]),
+    data = {"t_ns": np.array([s["t_ns"] for s in samples]), "angle_deg": np.array([np.nan if s["angle_deg"] is None else s["angle_deg"] for s in samples]),
             "level_db": np.array([s["dbm"] for s in samples]), "sim_db": np.array([s["dbm"] for s in samples]) - offset}
     out = plot_path(args.out) if args.out else Path(args.path) / "level.png"  # no silent .png added
     analysis.figure(out, data, run["summary"]["steps_detail"] if run["summary"] else run["streams"]["steps"],
