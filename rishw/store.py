@@ -234,18 +234,32 @@ def write_hdf5(path: Path, run: dict) -> Path:
     with h5py.File(out, "w") as h5:
         for stream, records in run["streams"].items():
             group = h5.create_group(stream)
-            keys = sorted({k for r in records for k, v in r.items() if isinstance(v, (int, float, str, type(None)))})
-            for key in keys:
-                values = [r.get(key) for r in records]
-                if all(isinstance(v, (int, float, type(None))) and not isinstance(v, bool) for v in values):
-                    group.create_dataset(key, data=np.array([np.nan if v is None else v for v in values],
-                                                            dtype=float if any(isinstance(v, float) or v is None
-                                                                               for v in values) else np.int64))
-                else:
-                    group.create_dataset(key, data=np.array(["" if v is None else str(v) for v in values],
-                                                            dtype=h5py.string_dtype()))
+            for key in sorted({k for r in records for k in r}):
+                group.create_dataset(key, data=_column([r.get(key) for r in records], h5py))
         for name in ("summary", "metadata"):
             if run.get(name):
                 h5.attrs[name] = json.dumps(run[name], default=_jsonable)
     return out
+
+
+def _column(values: list, h5py) -> np.ndarray:
+    """A field of every record as one array: numbers (a missing one NaN), flags (true/false, or
+    1/0/NaN where some are missing), lists of numbers (a burst's levels, a step's rows: one
+    variable-length row each), anything else as text."""
+    def are(*types):
+        return all(isinstance(v, types) for v in values if v is not None)
+
+    if are(bool):
+        if None not in values:
+            return np.array(values, dtype=bool)
+        return np.array([np.nan if v is None else float(v) for v in values])
+    if are(int, float) and not any(isinstance(v, bool) for v in values):
+        exact = are(int) and None not in values
+        return np.array([np.nan if v is None else v for v in values], dtype=np.int64 if exact else float)
+    if are(list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for v in values if v for x in v):
+        column = np.empty(len(values), dtype=h5py.vlen_dtype(np.float64))
+        column[:] = [np.array(v or [], dtype=np.float64) for v in values]
+        return column
+    return np.array(["" if v is None else v if isinstance(v, str) else json.dumps(v, default=_jsonable)
+                     for v in values], dtype=h5py.string_dtype())
 

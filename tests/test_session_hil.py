@@ -89,6 +89,10 @@ def test_row_by_row_device_timed_against_the_truth(chamber, tmp_path):
     import h5py
     with h5py.File(result.path / "run.h5") as h5:
         assert np.allclose(h5["steps/angle_error_deg"][:], [st["angle_error_deg"] for st in steps])
+        # everything: the bursts' levels (a burst a row), each step's rows, flags as flags
+        assert np.array_equal(np.concatenate(h5["readings/dbm"][:]), [v for r in streams["readings"] for v in r["dbm"]])
+        assert [list(r) for r in h5["steps/rows"][:]] == [st["rows"] for st in steps]
+        assert h5["steps/late"].dtype == bool and not h5["steps/late"][:].any()
     assert (result.path / "level.png").exists()
     assert any(e.get("event") == "run ended" and e.get("ended") == "done" for e in on_disk["streams"]["events"])
     instruments = json.loads((result.path / "metadata.json").read_text())["instruments"]
