@@ -104,7 +104,7 @@ def test_an_emergency_stop_after_an_abort_says_what_stopped_the_table(daemon):
     if stop["quick_stop"]:
         assert answer["how"].startswith("quick stop by the run's process"), answer
     else:
-        assert "had already stopped the table (SIGINT)" in answer["how"], answer
+        assert "had already stopped the table (aborted)" in answer["how"], answer
 
 
 def test_bad_submissions_get_one_clear_4xx_and_nothing_is_queued(daemon):
@@ -210,6 +210,48 @@ def test_sigterm_mid_run_stops_the_table_completes_the_run_and_exits_0(tmp_path)
     (run,) = [p for p in (tmp_path / "runs").iterdir() if p.is_dir()]
     assert (run / "summary.json").exists(), "the run's files are complete"
     assert not (tmp_path / "d.sock").exists()
+
+
+def _run_process(daemon_pid: int) -> int:
+    """The daemon's `rishw run` process (from /proc: no pgrep needed)."""
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            cmdline = (stat.parent / "cmdline").read_bytes().split(b"\0")
+        except (OSError, IndexError, ValueError):
+            continue  # ended meanwhile
+        if ppid == daemon_pid and b"run" in cmdline[1:4]:
+            return int(stat.parent.name)
+    raise AssertionError("no run process")
+
+
+def test_an_abort_of_a_hung_run_kills_it_and_the_daemon_says_how_the_table_stands(tmp_path):
+    """A run's process that no longer answers (stopped, as a deadlock would leave it) neither
+    stops the table nor ends on an abort: it is killed after ABORT_WAIT_S, the daemon reads the
+    drive (its heartbeat consumer stopped it) and the history says so (the item stayed running
+    and the queue blocked for good)."""
+    from rishw.daemon.worker import ABORT_WAIT_S
+
+    config = tmp_path / "chamber.toml"
+    with emulator("--chamber-config", str(config)) as (ep, _), BackdoorClient(ep["backdoor"]) as backdoor:
+        proc = run_daemon("--config", str(config), "--socket", str(tmp_path / "d.sock"), "--runs",
+                          str(tmp_path / "runs"))
+        try:
+            client = ready(proc, tmp_path / "d.sock")
+            item = client.submit(session=SESSION | {"to_deg": 60.0})
+            client.start()
+            turning(client, backdoor)
+            os.kill(_run_process(proc.pid), signal.SIGSTOP)
+            t0 = time.monotonic()
+            assert client.abort() == {"aborted": True}
+            done = client.wait(item["id"], timeout_s=ABORT_WAIT_S + 30)
+            assert ABORT_WAIT_S <= time.monotonic() - t0 < ABORT_WAIT_S + 15
+            assert done["ended"].startswith("aborted (failed: rishw run exited -9; turntable standing at"), done
+            assert "0x8130" in done["ended"] or "heartbeat" in done["ended"], done
+            assert not backdoor.call("turntable")["moving"]
+            assert "its process killed" in proc.stderr_text()
+        finally:
+            stop(proc)
 
 
 def test_the_client_commands(daemon, tmp_path):

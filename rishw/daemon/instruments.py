@@ -35,6 +35,26 @@ def probe(name: str, section: dict) -> dict:
                 "moving": status.moving, "fault": status.fault, "angle_deg": status.angle_deg}
 
 
+def secure_turntable(section: dict, settle_s: float = 2.0) -> str:
+    """After a run's process ended without its log saying the turntable stopped (killed, hung,
+    crashed): the table stopped where the daemon can (a positioner's ST; a CiA 402 drive is read
+    only, its heartbeat consumer stops it), and what it does now, in words for the history."""
+    try:
+        with make_turntable(checked(dict(section), {}), enable=False) as tt:
+            status = tt.status()
+            if status.moving:
+                tt.stop_safely()
+            deadline = time.monotonic() + settle_s
+            while status.moving and time.monotonic() < deadline:
+                time.sleep(0.1)
+                status = tt.status()
+    except Exception as exc:  # noqa: BLE001 - said, whatever it is
+        return f"turntable not reachable ({exc}): check it"
+    if status.moving:
+        return f"turntable STILL MOVING at {status.angle_deg:.2f} deg: stop it by hand"
+    return f"turntable standing at {status.angle_deg:.2f} deg" + (f" (drive: {status.fault})" if status.fault else "")
+
+
 class InstrumentMonitor:
     def __init__(self, sections: dict[str, dict], on_change=None) -> None:
         self.sections = sections

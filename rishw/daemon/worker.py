@@ -3,9 +3,12 @@
 The run's process is exactly what `rishw run` is, so a service around it costs the run's timing
 nothing, and a crash of the run never takes the queue with it (bluesky-queueserver's worker).
 Abort is SIGINT to that process (its `finally` stops the turntable, cancels the timed latches,
-closes the run files); the emergency stop is SIGUSR1 (a quick stop on the drive), and if the
-run neither confirms the stop nor ends within ESTOP_WAIT_S it is killed, and the drive's
-heartbeat consumer stops the table. The run directory is followed as it is written, for the live events.
+closes the run files); the emergency stop is SIGUSR1 (a quick stop on the drive). A run that
+neither confirms its stop (its log) nor ends within ESTOP_WAIT_S of an emergency stop, or
+ABORT_WAIT_S of an abort, is hung: its process is killed. A run's process that ended without
+its log saying the table stopped leaves the daemon to secure the turntable (`secure_turntable`:
+a positioner stopped, a CiA 402 drive stopped by its heartbeat consumer) and say how it stands.
+The run directory is followed as it is written, for the live events.
 """
 
 from __future__ import annotations
@@ -24,15 +27,17 @@ import structlog
 
 from rishw import config as configuration
 from rishw.daemon.events import EventHub
-from rishw.daemon.instruments import InstrumentMonitor
+from rishw.daemon.instruments import InstrumentMonitor, secure_turntable
 from rishw.daemon.queue import Item, SessionQueue
 from rishw.errors import RishwError
 from rishw.interrupts import ESTOP
+from rishw.session.instruments import sections_of
 from rishw.session.run import UNCONFIRMED
 
 log = structlog.get_logger("rishw.daemon")
 
 ESTOP_WAIT_S = 5.0  # for the run to confirm the stop (its log, flushed every 0.25 s) or to end
+ABORT_WAIT_S = 15.0  # the same after an abort (a stop confirmed in 3 s, or a quick stop; the cancel)
 FOLLOW_S = 0.1
 
 
@@ -49,6 +54,8 @@ class Worker:
         self._proc_lock = threading.Lock()
         self._table_stopped = threading.Event()  # the run's log says the turntable stopped
         self._table_stopped_by: dict = {}  # that log line (why, and whether it was a quick stop)
+        self._secured = threading.Event()  # the run's process ended; secured_how says how the table stands
+        self.secured_how: str | None = None
         self.table: dict | None = None  # what the surface shows: the running plan's table at its last latch
         self._closed = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="session-worker", daemon=True)
@@ -87,6 +94,21 @@ class Worker:
             self._ending = why
             proc.send_signal(sig)
         log.warning("session ended by the daemon", why=why, pid=proc.pid)
+        if sig != ESTOP:  # estop() waits itself, shorter
+            threading.Thread(target=self._kill_if_hung, args=(proc, why, ABORT_WAIT_S), name="abort watch",
+                             daemon=True).start()
+        return True
+
+    def _kill_if_hung(self, proc: subprocess.Popen, why: str, wait_s: float) -> bool:
+        """Kill the run's process if it neither confirmed its stop nor ended within wait_s; True if killed."""
+        deadline = time.monotonic() + wait_s
+        while proc.poll() is None and not self._table_stopped.is_set() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        if proc.poll() is not None or self._table_stopped.is_set():
+            return False
+        proc.kill()
+        log.critical(f"the run neither stopped the table nor ended within {wait_s:g} s of the {why}: its process "
+                     f"killed; the daemon secures the turntable", pid=proc.pid)
         return True
 
     def estop(self) -> dict:
@@ -99,17 +121,14 @@ class Worker:
         if proc is None or proc.poll() is not None:  # taken from the queue, its process not (yet, any more) running
             return {"session": "ending", "note": "no session process was running the turntable: one still "
                                                  "starting gets the emergency stop as it starts"}
-        deadline = t0 + ESTOP_WAIT_S
-        while proc.poll() is None and not self._table_stopped.is_set() and time.monotonic() < deadline:
-            time.sleep(0.01)
-        if proc.poll() is not None:
+        killed = self._kill_if_hung(proc, "emergency stop", ESTOP_WAIT_S)
+        if proc.poll() is not None and not killed:
             self._table_stopped.wait(4 * FOLLOW_S)  # the follower's last pass over the run's log
         stop = self._table_stopped_by
-        if proc.poll() is None and not self._table_stopped.is_set():
-            proc.kill()
-            how = "the run's process killed: the drive's heartbeat consumer stops the table"
-        elif not self._table_stopped.is_set():
-            how = "the run's process ended with no stop confirmed in its log: check the turntable"
+        if killed or not self._table_stopped.is_set():
+            self._secured.wait(ESTOP_WAIT_S)  # the worker secures the turntable once the process is gone
+            how = (f"the run's process {'killed' if killed else 'ended with no stop confirmed in its log'}; "
+                   f"{self.secured_how or 'the turntable not checked yet: check it'}")
         elif stop.get("event") == UNCONFIRMED:
             how = "the run's process could not confirm its stop: check the turntable"
         elif not stop.get("quick_stop"):
@@ -129,6 +148,9 @@ class Worker:
         proc = self.proc
         if proc is not None and proc.poll() is None:
             proc.kill()
+            log.critical(f"the run did not end within {timeout_s:g} s of the daemon's stop: its process killed; "
+                         f"the daemon secures the turntable", pid=proc.pid)
+            self._thread.join(5.0)  # the worker secures it (secure_turntable) before the daemon ends
 
     # ------------------------------------------------------------------ the loop
     def _next(self) -> Item | None:
@@ -148,6 +170,8 @@ class Worker:
                 self._ending, self._pending = None, None
                 self._table_stopped.clear()
                 self._table_stopped_by = {}
+                self._secured.clear()
+                self.secured_how = None
             return item
 
     def _loop(self) -> None:
@@ -201,12 +225,28 @@ class Worker:
             with self._proc_lock:
                 self.proc, self._pending = None, None
         run_dir = run_dir or _new_run(self.runs_root, before)
+        if run_dir is not None and not self._table_stopped.is_set():  # it began, and never said the table stopped
+            self.secured_how = self._secure()
+        self._secured.set()
         summary = _summary(run_dir)
-        why = f": {said[0]}" if said else ""  # a run refused before it began says why in its last line
+        why = f": {said[0]}" if said and code > 0 else ""  # a run refused says why in its last line; a killed one not
         ended = (summary or {}).get("ended") or f"failed: rishw run exited {code}{why}"
+        if self.secured_how:
+            ended = f"{ended}; {self.secured_how}"
         if self._ending:  # the daemon's reason first, the run's own when it says more
             ended = self._ending if ended in ("done", self._ending) else f"{self._ending} ({ended})"
         return ended, str(run_dir) if run_dir else None
+
+    def _secure(self) -> str:
+        try:
+            section = sections_of(configuration.load(self.chamber_file)).get("turntable") or {}
+        except Exception as exc:  # noqa: BLE001 - said, whatever it is
+            return f"turntable not checked (chamber config: {exc}): check it"
+        how = secure_turntable(section)
+        (log.info if how.startswith("turntable standing") else log.critical)(
+            "the run's process ended without its log saying the turntable stopped", turntable=how)
+        self.hub.publish("log", level="critical", event=f"run ended without a confirmed stop: {how}")
+        return how
 
     def _plan(self, item: Item):
         """The item's plan, as its run builds it: its tables say what the surface shows at each latch."""
