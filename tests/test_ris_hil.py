@@ -235,6 +235,20 @@ def test_the_driver_follows_latched_reports(chamber):
         np.testing.assert_array_equal(true_table(backdoor), TABLES[0])
 
 
+def test_the_driver_follows_a_timed_latch_whose_ack_was_lost(chamber):
+    """The ACK lost, the latch due sooner than the retransmission: its LATCHED report comes
+    before the ACK does, and is the driver's (it was dropped as unknown: `table` kept the old row)."""
+    endpoints, backdoor = chamber
+    with RisController(endpoints["ris"]) as ris:
+        ris.write_table(TABLES[0])
+        t_us = ris.time_us() + 40_000  # the retransmission waits 66 ms (115200 baud)
+        backdoor.call("drop_acks", n=1)
+        ris.schedule(t_us, {3: TABLES[1][3]})
+        ris.poll_events(0.2)
+        np.testing.assert_array_equal(ris.table, true_table(backdoor))
+        assert not true_table(backdoor)[3].tolist() == TABLES[0][3].tolist(), "it latched"
+
+
 def test_a_write_trusting_the_table_also_writes_what_a_timed_latch_changed(chamber):
     """write_table(verify=False) after a timed latch whose LATCHED report nobody has read yet
     (it ran; the report waits in the port), and before one that has not run yet."""

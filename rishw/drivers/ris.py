@@ -9,7 +9,7 @@ shows or says that it does not. The device clock (ris_clock) and a plan's frames
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -120,6 +120,7 @@ class RisController(RisLink):
         """RESET, then INFO until the controller answers again (it may drop bytes for 100 ms)."""
         self.request(fp.Reset())
         self.table = np.zeros(self._shape(), dtype=np.uint8)
+        self._timed.clear()  # a reset empties the queue and disarms LATCH_AT
         self.request(fp.Info(), fp.InfoReply)
 
     def write_row(self, m: int, states, latch: bool = False) -> fp.Ack:
@@ -200,18 +201,30 @@ class RisController(RisLink):
     def latch_at(self, t_us: int) -> fp.Ack:
         """Latch the staging area when the device clock reaches t_us. What the surface then shows
         is known only from a read: `table` is forgotten when LATCHED reports it."""
-        ack = self.request(fp.LatchAt(t_us=int(t_us)))
-        self._timed[ack.seq] = None
-        return ack
+        return self._timed_request(fp.LatchAt(t_us=int(t_us)), None)
 
     def schedule(self, t_us: int, rows: dict[int, np.ndarray]) -> fp.Ack:
         """Queue rows to be latched when the device clock reaches t_us; the LATCHED report (with
         the ack's seq) applies them to `table`, so `table` says what the surface shows."""
         rows = {int(m): np.asarray(s, dtype=np.uint8).copy() for m, s in rows.items()}
         entries = tuple((m, fp.pack_row(s, self.info.bits)) for m, s in sorted(rows.items()))
-        ack = self.request(fp.Schedule(t_us=int(t_us), rows=entries))
-        self._timed[ack.seq] = rows
-        return ack
+        return self._timed_request(fp.Schedule(t_us=int(t_us), rows=entries), rows)
+
+    def _timed_request(self, msg: fp.Message, rows: dict | None) -> fp.Ack:
+        """A timed latch, known by its seq before it is sent: when its ACK is lost and the latch
+        is due sooner than the retransmission, its LATCHED report comes first (and was dropped
+        as unknown). Refused, it is forgotten; unanswered, what the surface shows is unknown."""
+        seq = self.next_seq()
+        self._timed[seq] = rows
+        try:
+            return self.exchange(fp.encode(replace(msg, seq=seq)), seq, fp.Ack, msg.TYPE.name)
+        except RisNakError:
+            self._timed.pop(seq, None)
+            raise
+        except RisError:
+            self._timed.pop(seq, None)
+            self.table = None  # it may have latched, or may yet: read it to know
+            raise
 
     def cancel_schedule(self) -> fp.Ack:
         ack = self.request(fp.CancelSchedule())
