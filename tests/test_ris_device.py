@@ -347,3 +347,13 @@ def test_a_measurement_waits_for_a_frame_that_arrived_before_its_instants(monkey
         release.set()
         host.close()
         frontend.stop()
+
+
+@pytest.mark.parametrize("t_us", [2**63, 2**64 - 1])
+def test_a_far_future_instant_is_found_without_nudging_it_nanosecond_by_nanosecond(monkeypatch, t_us):
+    """host_ns() of a far-future booking (valid, never due) ran its 2 x 10,000 nudges, 3 ms, on
+    every pass of the controller's loop: every reply came 60 times slower until a cancel."""
+    clock = DeviceClock(offset_us=1000.0, drift_ppm=40.0)
+    reads = []
+    monkeypatch.setattr(clock, "device_us", lambda host_ns=None: reads.append(host_ns) or 0)
+    assert clock.host_ns(t_us) > 2**53 and len(reads) <= 2
