@@ -22,8 +22,8 @@ def _reference_dbm(world: World, start_ns: int, count: int, period_s: float) -> 
     return np.array(out) + world.link.offset_db(world.surface)
 
 
-def _world_with(switches: list[tuple[int, str]]) -> World:
-    world = World()
+def _world_with(switches: list[tuple[int, str]], **world_args) -> World:
+    world = World(**world_args)
     start, target = world.surface.synthesize(0.0)[0], world.surface.synthesize(5.0)[0]
     world.apply(start, T0_NS - 1_000_000_000)
     for at_ns, kind in switches:
@@ -36,8 +36,15 @@ def _world_with(switches: list[tuple[int, str]]) -> World:
 
 @pytest.mark.parametrize("offset_us", [0.0, 3.0, 123.4, 251.0, 480.0, 499.0])
 @pytest.mark.parametrize("aperture_s", [0.5e-3, 12.5e-3])
-def test_a_reading_measures_a_switch_wherever_it_falls(offset_us, aperture_s):
-    world = _world_with([(T0_NS + int(offset_us * 1e3), "whole"), (T0_NS + 30_000_000 + int(offset_us * 1e3), "row")])
+@pytest.mark.parametrize("transients", [True, False], ids=["transients", "no-transients"])
+def test_a_reading_measures_a_switch_wherever_it_falls(offset_us, aperture_s, transients):
+    """Also without transients ([transient] enabled = false), where a switch is only a step in
+    level: it fell between the coarse points and was read 1.4-2.9 dB off."""
+    from rishw.model.transients import TransientModel
+
+    extra = {} if transients else {"transient": TransientModel(enabled=False)}
+    world = _world_with([(T0_NS + int(offset_us * 1e3), "whole"), (T0_NS + 30_000_000 + int(offset_us * 1e3), "row")],
+                        **extra)
     meter = PowerMeter(world, noise_db=0.0, floor_dbm=-200.0)
     start, count = T0_NS - 2_000_000, int(np.ceil(0.06 / aperture_s))
     got = meter.readings_dbm(start, count, aperture_s)

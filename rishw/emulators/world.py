@@ -118,8 +118,9 @@ class World:
 
     def unsettled_instants(self, start_ns: int, end_ns: int, step_ns: int) -> np.ndarray:
         """A grid step_ns fine over where the surface is unsettled from start_ns to end_ns, one
-        point beyond each end of each stretch, and 1 ns before each switch (the rail drops at
-        its instant, not gradually): where a measurement must look closely."""
+        point beyond each end of each stretch, and each switch and 1 ns before it, settled or not
+        (the level steps at its instant: without transients, a switch is nothing but that step):
+        where a measurement must look closely."""
         self._wait_for_switches(end_ns)
         with self.lock:
             horizon_ns = round(self._state.horizon_s * 1e9)
@@ -128,7 +129,8 @@ class World:
                                              _merged(switches, horizon_ns, start_ns, end_ns)] + [switches - 1]))
             unsettled = ~self._state.settled_many(grid / 1e9)
         near = unsettled | np.roll(unsettled, 1) | np.roll(unsettled, -1)
-        return grid[near]
+        edges = np.concatenate([switches - 1, switches])
+        return np.union1d(grid[near], edges[(edges >= start_ns) & (edges <= end_ns)])
 
     def angles_at(self, times_ns) -> list[float | None]:
         """The true angle at each instant within the kept history (None outside it): the last
