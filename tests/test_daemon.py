@@ -129,6 +129,9 @@ def test_bad_submissions_get_one_clear_4xx_and_nothing_is_queued(daemon):
     r = client.http.post("/queue", content=b" " * (300 * 1024), headers={"content-type": "application/json"})
     assert r.status_code == 413
     assert client.http.get("/runs/..%2F..%2Fetc").status_code == 404
+    for path in ("/runs/r1%00", "/runs/r1%00/summary.json"):  # a NUL was a plain-text 500
+        r = client.http.get(path)
+        assert r.status_code == 404 and "no run" in r.json()["error"], r.text
     assert client.http.get("/openapi.json").json()["info"]["title"] == "rishw daemon"
     assert client.queue()["items"] == []
 

@@ -152,7 +152,7 @@ def make_app(daemon, token: str | None = None) -> FastAPI:
     @app.get("/runs/{name}/{file}")
     def run_file(name: str, file: str):
         path = _run_dir(daemon.runs_root, name) / file
-        if "/" in file or file.startswith(".") or not path.is_file():
+        if "/" in file or "\0" in file or file.startswith(".") or not path.is_file():
             raise ApiError(404, f"run {name} has no file {file!r}")
         return FileResponse(path)
 
@@ -199,6 +199,8 @@ def _item(fn, item_id: str):
 
 
 def _run_dir(root: Path, name: str) -> Path:
+    if "\0" in name:  # no path holds one (resolve() raises)
+        raise ApiError(404, f"no run {name!r} (GET /runs lists them)")
     path = (root / name).resolve()
     if path.parent != root.resolve() or not (path / "events.jsonl").exists():
         raise ApiError(404, f"no run {name!r} (GET /runs lists them)")
