@@ -130,6 +130,24 @@ def test_a_twin_stopped_mid_run_and_resumed_writes_nothing_twice():
     assert sorted(r["k"] for r in replies) == list(range(STEPS))
 
 
+def test_a_port_that_drains_nothing_ends_the_write_in_bounded_time(monkeypatch):
+    """A full output buffer that never empties (a port gone deaf) was waited on for ever, the
+    lock held: the write gives up after WRITE_TIMEOUT_S, and the process says so and ends."""
+    monkeypatch.setattr(step_process, "WRITE_TIMEOUT_S", 0.05)
+    read_end, full = os.pipe()
+    os.set_blocking(full, False)
+    try:
+        while True:
+            os.write(full, b"x" * 65536)
+    except BlockingIOError:
+        pass
+    t0 = time.monotonic()
+    assert step_process._write(full, frame(0)) is False
+    assert time.monotonic() - t0 < 1.0
+    os.close(read_end)
+    os.close(full)
+
+
 def test_step_cpus_by_default_and_as_given_and_refused():
     allowed = sorted(os.sched_getaffinity(0))
     assert step_cpus({}) == allowed[-2:]
