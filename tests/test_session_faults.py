@@ -64,11 +64,17 @@ def _the_run(runs: Path) -> dict:
     return read_run(path)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_a_signal_mid_run_stops_the_table_and_ends_the_run(chamber, sig):
+@pytest.mark.parametrize("sig, timing", [(signal.SIGINT, "device"), (signal.SIGTERM, "device"),
+                                         (signal.SIGINT, "host")])
+def test_a_signal_mid_run_stops_the_table_and_ends_the_run(chamber, sig, timing):
     config, session, backdoor, runs = chamber
+    session.write_text(SESSION + f'timing = "{timing}"\n')
+    before = backdoor.call("latches")["count"]
     proc = _start(config, session, runs)
     _wait_turning(backdoor, proc)
+    deadline = time.monotonic() + 30
+    while backdoor.call("latches")["count"] < before + 3 and time.monotonic() < deadline:  # the start table, 2 steps
+        time.sleep(0.01)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 128 + sig, err
@@ -79,6 +85,11 @@ def test_a_signal_mid_run_stops_the_table_and_ends_the_run(chamber, sig):
     assert run["finished"] and run["summary"]["ended"] == ("aborted" if sig == signal.SIGINT else "SIGTERM")
     assert any(e.get("event") == "run ended" for e in run["streams"]["events"])
     assert backdoor.call("state")["queue_len"] == 0, "pending timed latches cancelled"
+    # every step the surface switched is recorded as switched (host timing: also one written
+    # just before the abort, whose ACK came as the step processes were ended)
+    steps = run["summary"]["steps_detail"]
+    switched = {e["seq"] for e in backdoor.call("latches", since=before)["latches"]} & {st["seq"] for st in steps}
+    assert switched and switched == {st["seq"] for st in steps if st["latched_us"] is not None}, steps
 
 
 def test_kill_9_mid_run_the_drive_stops_itself_and_the_run_stays_readable(chamber):

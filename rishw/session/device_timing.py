@@ -129,7 +129,7 @@ class DeviceTimedSteps(TimedSteps):
         if moved and soonest - now > REBOOK_LEAD_S * 1e9:
             with self.lock:
                 self.ris.cancel_schedule()
-                self._collect_locked()  # a latch reported just before the cancel stays latched
+                self.collect_locked()  # a latch reported just before the cancel stays latched
             for s in pending:
                 if s.latched_us is None:
                     s.seq, s.reschedules = None, s.reschedules + 1
@@ -186,9 +186,11 @@ class DeviceTimedSteps(TimedSteps):
 
     def _collect(self) -> None:
         with self.lock:
-            self._collect_locked()
+            self.collect_locked()
 
-    def _collect_locked(self) -> None:
+    def collect_locked(self) -> None:
+        """The LATCHED reports read so far, each to its steps (the port lock held: also after the
+        run's final cancel, whose ACK comes after every latch before it)."""
         for event in self.ris.poll_events(0.0):
             batch = self.by_seq.get(event.seq, [])
             for step in batch:

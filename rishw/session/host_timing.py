@@ -28,6 +28,7 @@ log = structlog.get_logger("rishw.session")
 
 READY_TIMEOUT_S = 10.0
 LATE_WRITE_NS = 50_000  # a write this long after its deadline is a late step (the target: 99 % within it)
+LAST_ACKS_S = 0.05  # at the end, the ACKs of the last writes are waited for this long (a frame each way)
 
 
 def step_cpus(settings: dict) -> list[int]:
@@ -84,11 +85,22 @@ class HostTimedSteps(TimedSteps):
                 self.close()
 
     def close(self) -> None:
-        """The step processes ended, on every path (the run's end calls it too)."""
+        """The step processes ended, on every path (the run's end calls it too); what they wrote
+        before is still recorded, with its acknowledgement (an abort right after a write left
+        a switch the surface made unrecorded, and the samples after it on the step before)."""
         for proc in self._procs:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
+        if self._replies is not None and self.sent_ns:
+            deadline = time.monotonic() + LAST_ACKS_S
+            try:
+                self._collect(ended=True)
+                while self.written and time.monotonic() < deadline:
+                    time.sleep(LOOP_S)
+                    self._collect(ended=True)
+            except Exception as exc:  # noqa: BLE001 - the run is ending: said, never hiding why
+                log.warning("the step processes' last writes not all recorded", error=str(exc))
         for fd in self._commands:
             with contextlib.suppress(OSError):
                 os.close(fd)
@@ -182,10 +194,14 @@ class HostTimedSteps(TimedSteps):
                         "frame": self.prepared[step.index].frame.hex()})
             self.sent_ns[step.index] = step.scheduled_ns = step.planned_ns
 
-    def _collect(self) -> None:
+    def _collect(self, ended: bool = False) -> None:
+        """What the step processes wrote, and the controller's ACKs of it (`ended`: they were
+        ended, so the end of their pipe is expected)."""
         while select.select([self._replies], [], [], 0)[0]:
             chunk = self._replies.read(65536)
             if not chunk:
+                if ended:
+                    break
                 raise RisError("the step processes ended before the steps were written")
             self._buffer += chunk
             *lines, self._buffer = self._buffer.split(b"\n")

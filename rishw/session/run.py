@@ -73,6 +73,7 @@ class Run:
         self._slow_since: float | None = None
         self._off_speed_since: float | None = None
         self._host_steps: HostTimedSteps | None = None
+        self._device_steps: DeviceTimedSteps | None = None
 
     # ------------------------------------------------------------------ the whole run
     def execute(self) -> RunResult:
@@ -176,7 +177,8 @@ class Run:
         spec = self.spec
         span_s = (spec.preroll_deg + spec.to_deg - spec.from_deg) / spec.speed_deg_s
         if spec.timing == "device":
-            DeviceTimedSteps(self, fit).execute(time.monotonic() + span_s + 5.0)
+            self._device_steps = DeviceTimedSteps(self, fit)
+            self._device_steps.execute(time.monotonic() + span_s + 5.0)
         else:
             self._host_steps.execute(time.monotonic() + span_s + 5.0)
         end = spec.to_deg + spec.postroll_deg
@@ -290,6 +292,8 @@ class Run:
             if self._can_book():  # a controller without the queue has nothing pending
                 with self.inst.keeper.port_lock:
                     self.inst.ris.cancel_schedule()
+                    if self._device_steps is not None:  # a latch just before the end is still recorded
+                        self._device_steps.collect_locked()
         except Exception as exc:  # noqa: BLE001 - said in the run's log, whatever it is
             log.error("pending timed latches not cancelled", error=str(exc))
 
