@@ -243,6 +243,25 @@ def test_a_controller_without_the_timed_latch_queue_is_host_timed_by_default(tmp
     assert not any(e.get("level") == "error" for e in events), [e for e in events if e.get("level") == "error"]
 
 
+def test_a_run_on_the_serial_positioner_switches_on_its_angles(tmp_path):
+    """The 2090 reads its angle in 0.1 deg steps, so its velocity over 0.25 s strays up to 0.4
+    deg/s at 10 deg/s: the angle fit's band was 2 % (0.2 deg/s), took almost no sample, and a
+    run on it never switched a step (the table turned past the run's end)."""
+    with emulator() as (ep, _), BackdoorClient(ep["backdoor"]) as backdoor:
+        with connect(sections_from_endpoints(ep, turntable="serial")) as inst:
+            before = backdoor.call("latches")["count"]
+            result = run(SessionSpec(name="t", clock_history_s=3.0), config.load(None), inst, tmp_path)
+            latches = [e for e in backdoor.call("latches", since=before)["latches"] if e["source"] == "schedule"]
+            true_angle = np.array(backdoor.call("angles", times_ns=[e["host_ns"] for e in latches])["angles_deg"])
+            assert not backdoor.call("turntable")["moving"]
+    s = result.summary
+    assert s["ended"] == "done" and s["steps_latched"] == 16 and len(latches) == 16, s["ended"]
+    angle_error = np.abs(true_angle - [st["angle_deg"] for st in s["steps_detail"]])
+    # 0.1 deg readings stamped at the middle of their 11 ms round trip at 9600 baud (when the
+    # controller samples within it is not published): 4-37 mdeg, median 19 (idle, 2026-12-18)
+    assert np.median(angle_error) <= 0.04 and np.max(angle_error) <= 0.15, angle_error
+
+
 def test_an_emulated_chamber_keeps_the_configs_settings_but_not_its_instruments(tmp_path):
     """--emulated --config FILE: the emulator says where the instruments are and what they are;
     the file still says how to drive them (it was dropped whole: its soft limits went unused)."""

@@ -50,11 +50,13 @@ class AngleFit:
     """Fed by the turntable driver's receive thread (`add`), asked by one step loop (`line`)."""
 
     def __init__(self, speed_deg_s: float, window_s: float = 1.0, min_samples: int = 10,
-                 tolerance: float = 0.02) -> None:
+                 tolerance: float = 0.02, velocity_noise_deg_s: float = 0.0) -> None:
         self.speed_deg_s = speed_deg_s
         self.window_ns = int(window_s * 1e9)
         self.min_samples = min_samples
-        self.tolerance = tolerance
+        # the band of velocity readings taken as the run's speed: `tolerance` of it, or more where
+        # the turntable's own readings stray more (a 2090's 0.1 deg readings over 0.25 s: 0.4 deg/s)
+        self.band_deg_s = max(tolerance * speed_deg_s, 1.5 * velocity_noise_deg_s)
         self._samples: deque[tuple[int, float]] = deque()
         self._lock = threading.Lock()
         self.restarts = 0  # how often the speed changed under the window
@@ -63,9 +65,9 @@ class AngleFit:
 
     def add(self, sample: PositionSample) -> None:
         """A turntable listener: keep it short (the driver's receive thread calls it). Only
-        samples at the run's speed count (within `tolerance`): the run-up would bend the line."""
+        samples at the run's speed count (within `band_deg_s`): the run-up would bend the line."""
         v = sample.velocity_deg_s
-        if v is None or abs(v - self.speed_deg_s) > self.tolerance * self.speed_deg_s:
+        if v is None or abs(v - self.speed_deg_s) > self.band_deg_s:
             with self._lock:
                 self._samples.clear()  # not at speed (yet, or any more): no line through it
                 self._added += 1

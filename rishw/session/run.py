@@ -78,7 +78,7 @@ class Run:
     # ------------------------------------------------------------------ the whole run
     def execute(self) -> RunResult:
         self.plan = self._check()
-        fit = self._fit = AngleFit(self.spec.speed_deg_s)
+        fit = self._fit = AngleFit(self.spec.speed_deg_s, velocity_noise_deg_s=self.turntable.velocity_noise_deg_s)
         listener = self._position_listener(fit)
         writer = self.writer = RunWriter(self.runs_root, self.spec.name)
         self._switches = SwitchLog(writer.append)
@@ -215,12 +215,12 @@ class Run:
         if self._slow_since is not None and now - self._slow_since > STALL_S:
             raise TurntableError(f"{name}: the table stopped turning at {sample.angle_deg:.3f} deg during the run "
                                  f"(soft limits {self.turntable.min_deg:g} .. {self.turntable.max_deg:g} deg)")
-        off = v is not None and abs(v - spec.speed_deg_s) > self._fit.tolerance * spec.speed_deg_s
+        off = v is not None and abs(v - spec.speed_deg_s) > self._fit.band_deg_s
         self._off_speed_since = (self._off_speed_since or now) if off and sample.angle_deg >= spec.from_deg else None
         if self._off_speed_since is not None and now - self._off_speed_since > OFF_SPEED_S:
             raise TurntableError(f"{name}: the table turns at {v:.4g} deg/s, not at the run's {spec.speed_deg_s:g} "
-                                 f"deg/s (more than {self._fit.tolerance:.0%} off: no step can be timed by its "
-                                 f"angle); check the drive's speed")
+                                 f"deg/s (more than {self._fit.band_deg_s:.3g} deg/s off: no step can be timed by "
+                                 f"its angle); check the drive's speed")
         if sample.angle_deg > spec.to_deg + spec.postroll_deg + OVERRUN_S * spec.speed_deg_s:
             raise RishwError(f"the table passed the run's end ({spec.to_deg + spec.postroll_deg:g} deg) at "
                              f"{sample.angle_deg:.3f} deg with steps still to switch; check the RIS link")

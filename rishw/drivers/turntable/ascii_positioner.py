@@ -36,6 +36,7 @@ from rishw.priority import raise_thread_priority
 
 SPEED_PRESETS_DEG_S = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 15.0, 20.0)  # S1 .. S8, per the controller's set-up
 # readings come in 0.1 deg steps: velocity is taken over this window, not between two readings
+READING_STEP_DEG = 0.1
 VELOCITY_WINDOW_NS = 250_000_000
 LINK_ERRORS = (serial.SerialException, OSError, termios.error)
 NUMBER = re.compile(r"[+-]?(\d+(\.\d*)?|\.\d+)")
@@ -281,6 +282,8 @@ class AsciiPositioner(Turntable):
         return PositionSample(t, angle, velocity, received)
 
     # ------------------------------------------------------------------ interface
+    velocity_noise_deg_s = READING_STEP_DEG / (VELOCITY_WINDOW_NS / 1e9)  # a reading's step over the window
+
     def _preset_for(self, speed: float) -> int:
         """The fastest preset (1-based, as S1 .. S8) not above the speed asked: never faster than asked or allowed."""
         allowed = [i for i, s in enumerate(self.speed_presets, 1) if s <= min(abs(speed), self.max_speed_deg_s) + 1e-9]

@@ -182,6 +182,7 @@ class Turntable(ABC):
 
     stopped_on_exit = False
     speed_presets: tuple[float, ...] | None = None  # the only speeds it turns at, if it has presets
+    velocity_noise_deg_s = 0.0  # how far its velocity readings stray at a constant speed (a coarse encoder)
 
     def stop_safely(self) -> bool:
         """stop(), or quick_stop() if that fails; never raises. True if the stop was confirmed."""
