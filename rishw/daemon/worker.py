@@ -38,6 +38,7 @@ log = structlog.get_logger("rishw.daemon")
 
 ESTOP_WAIT_S = 5.0  # for the run to confirm the stop (its log, flushed every 0.25 s) or to end
 ABORT_WAIT_S = 15.0  # the same after an abort (a stop confirmed in 3 s, or a quick stop; the cancel)
+SECURE_WAIT_S = 10.0  # for the worker to secure the turntable once the run's process is gone (stop, settle)
 FOLLOW_S = 0.1
 
 
@@ -126,7 +127,7 @@ class Worker:
             self._table_stopped.wait(4 * FOLLOW_S)  # the follower's last pass over the run's log
         stop = self._table_stopped_by
         if killed or not self._table_stopped.is_set():
-            self._secured.wait(ESTOP_WAIT_S)  # the worker secures the turntable once the process is gone
+            self._secured.wait(SECURE_WAIT_S)  # the worker secures the turntable once the process is gone
             how = (f"the run's process {'killed' if killed else 'ended with no stop confirmed in its log'}; "
                    f"{self.secured_how or 'the turntable not checked yet: check it'}")
         elif stop.get("event") == UNCONFIRMED:
@@ -150,7 +151,7 @@ class Worker:
             proc.kill()
             log.critical(f"the run did not end within {timeout_s:g} s of the daemon's stop: its process killed; "
                          f"the daemon secures the turntable", pid=proc.pid)
-            self._thread.join(5.0)  # the worker secures it (secure_turntable) before the daemon ends
+            self._thread.join(SECURE_WAIT_S)  # the worker secures it (secure_turntable) before the daemon ends
 
     # ------------------------------------------------------------------ the loop
     def _next(self) -> Item | None:
@@ -225,7 +226,7 @@ class Worker:
             with self._proc_lock:
                 self.proc, self._pending = None, None
         run_dir = run_dir or _new_run(self.runs_root, before)
-        if run_dir is not None and not self._table_stopped.is_set():  # it began, and never said the table stopped
+        if run_dir is not None and self._table_stopped_by.get("event") != "turntable stopped":  # began, never confirmed
             self.secured_how = self._secure()
         self._secured.set()
         summary = _summary(run_dir)
@@ -243,9 +244,9 @@ class Worker:
         except Exception as exc:  # noqa: BLE001 - said, whatever it is
             return f"turntable not checked (chamber config: {exc}): check it"
         how = secure_turntable(section)
-        (log.info if how.startswith("turntable standing") else log.critical)(
-            "the run's process ended without its log saying the turntable stopped", turntable=how)
-        self.hub.publish("log", level="critical", event=f"run ended without a confirmed stop: {how}")
+        level = "warning" if how.startswith("turntable standing") else "critical"
+        getattr(log, level)("the run's process ended without its log confirming the turntable stopped", turntable=how)
+        self.hub.publish("log", level=level, event=f"run ended without a confirmed stop: {how}")
         return how
 
     def _plan(self, item: Item):
