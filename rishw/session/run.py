@@ -44,6 +44,7 @@ log = structlog.get_logger("rishw.session")
 MOVE_TIMEOUT_S = 120.0
 STALL_S = 1.0  # below half the run's speed this long after the start: the table stopped turning
 OFF_SPEED_S = 0.5  # past from_deg, off the run's speed by more than the angle fit takes this long: a fault
+RUNUP_S = 2.0  # ... or, if it never was at speed yet (a slow run-up), this long
 OVERRUN_S = 0.5  # steps still to switch this long past to_deg + postroll_deg: the run went wrong
 UNCONFIRMED = "turntable stop NOT confirmed: check it"
 END_STEPS_S = 10.0  # the step processes killed, CANCEL_SCHEDULE through the RIS link's retries
@@ -72,6 +73,7 @@ class Run:
         self._acq_error: Exception | None = None
         self._slow_since: float | None = None
         self._off_speed_since: float | None = None
+        self._was_at_speed = False
         self._host_steps: HostTimedSteps | None = None
         self._device_steps: DeviceTimedSteps | None = None
 
@@ -204,24 +206,35 @@ class Run:
         past the run's end ends the run at once, not when the steps time out. (And the steps
         latched a moment ago go to disk.)"""
         self._switches.write_ready()
-        sample, spec, name = self.turntable.latest(), self.spec, self.turntable.name
+        sample, name = self.turntable.latest(), self.turntable.name
         fault = self.turntable.fault()
         if fault:
             raise TurntableFault(f"{name}: drive fault during the run: {fault}")
         if self._acq_error is not None:
             raise self._acq_error
-        now, v = time.monotonic(), sample.velocity_deg_s
+        self._check_motion(sample, name)
+
+    def _check_motion(self, sample, name: str) -> None:
+        """Stopped turning (below half the speed for STALL_S), off the speed the angle fit takes
+        past from_deg (OFF_SPEED_S; RUNUP_S if it never was at speed), or past the run's end."""
+        spec, now, v = self.spec, time.monotonic(), sample.velocity_deg_s
         self._slow_since = (self._slow_since or now) if v is not None and v < 0.5 * spec.speed_deg_s else None
         if self._slow_since is not None and now - self._slow_since > STALL_S:
             raise TurntableError(f"{name}: the table stopped turning at {sample.angle_deg:.3f} deg during the run "
                                  f"(soft limits {self.turntable.min_deg:g} .. {self.turntable.max_deg:g} deg)")
-        off = v is not None and abs(v - spec.speed_deg_s) > self._fit.band_deg_s
+        band = self._fit.band_deg_s
+        at_speed = v is not None and abs(v - spec.speed_deg_s) <= band
+        self._was_at_speed = self._was_at_speed or at_speed
+        off = v is not None and not at_speed and self._slow_since is None  # a stall is said above
         self._off_speed_since = (self._off_speed_since or now) if off and sample.angle_deg >= spec.from_deg else None
-        if self._off_speed_since is not None and now - self._off_speed_since > OFF_SPEED_S:
+        if (self._off_speed_since is not None
+                and now - self._off_speed_since > (OFF_SPEED_S if self._was_at_speed else RUNUP_S)):
             raise TurntableError(f"{name}: the table turns at {v:.4g} deg/s, not at the run's {spec.speed_deg_s:g} "
-                                 f"deg/s (more than {self._fit.band_deg_s:.3g} deg/s off: no step can be timed by "
-                                 f"its angle); check the drive's speed")
-        if sample.angle_deg > spec.to_deg + spec.postroll_deg + OVERRUN_S * spec.speed_deg_s:
+                                 f"deg/s (more than {band:.3g} deg/s off: no step can be timed by its angle); "
+                                 f"check the drive's speed")
+        # time-synchronised steps follow the clock: a table faster within the band is ahead of them
+        ahead = band / spec.speed_deg_s * (spec.to_deg - spec.from_deg + spec.preroll_deg) if spec.sync == "time" else 0
+        if sample.angle_deg > spec.to_deg + spec.postroll_deg + OVERRUN_S * spec.speed_deg_s + ahead:
             raise RishwError(f"the table passed the run's end ({spec.to_deg + spec.postroll_deg:g} deg) at "
                              f"{sample.angle_deg:.3f} deg with steps still to switch; check the RIS link")
 
@@ -288,7 +301,8 @@ class Run:
         """The step processes ended and the timed latches still booked cancelled."""
         try:
             if self._host_steps is not None:
-                self._host_steps.close()
+                with self.inst.keeper.port_lock:  # it reads the last ACKs
+                    self._host_steps.close()
             if self._can_book():  # a controller without the queue has nothing pending
                 with self.inst.keeper.port_lock:
                     self.inst.ris.cancel_schedule()
