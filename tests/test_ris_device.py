@@ -356,4 +356,4 @@ def test_a_far_future_instant_is_found_without_nudging_it_nanosecond_by_nanoseco
     clock = DeviceClock(offset_us=1000.0, drift_ppm=40.0)
     reads = []
     monkeypatch.setattr(clock, "device_us", lambda host_ns=None: reads.append(host_ns) or 0)
-    assert clock.host_ns(t_us) > 2**53 and len(reads) <= 2
+    assert clock.host_ns(t_us) - clock.epoch_ns > 2**53 and len(reads) <= 2

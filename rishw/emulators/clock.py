@@ -8,7 +8,7 @@ import time
 
 
 NUDGE_MAX = 10_000
-FAR_NS = 2**53  # CLOCK_MONOTONIC at 104 days: beyond it a float cannot tell 1 ns apart
+FAR_NS = 2**53  # 104 days after the clock's start: no booking that far is ever due here
 
 
 class DeviceClock:
@@ -34,7 +34,7 @@ class DeviceClock:
         """The first host instant at which the device clock reads device_us (the float inverse can
         be a nanosecond off either way, so it is nudged until device_us reads exactly right)."""
         host_ns = math.ceil(self.epoch_ns + (device_us - self.offset_us) * 1000.0 / self.rate)
-        if host_ns > FAR_NS:  # t_us = 2**63: never due in an emulator's life, and 1 ns is below a float's step
+        if host_ns - self.epoch_ns > FAR_NS:  # t_us = 2**63: never due in an emulator's life
             return host_ns
         for _ in range(NUDGE_MAX):  # bounded
             if self.device_us(host_ns) >= device_us:
