@@ -7,6 +7,8 @@ Bounded: the start has a timeout, and the emulator's stderr is read all the time
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import json
 import os
 import queue
@@ -15,6 +17,19 @@ import subprocess
 import sys
 import threading
 from contextlib import contextmanager
+
+
+PR_SET_PDEATHSIG = 1
+_prctl = ctypes.CDLL(None, use_errno=True).prctl  # looked up here: the child only calls it (no lock after fork)
+
+
+def _end_with(parent: int) -> None:
+    """In the child before exec: SIGTERM when the process that started it dies (a kill -9 of
+    `rishw run --emulated`, of a test run), which the group's signal did before it had a session
+    of its own; at once if that process is gone already."""
+    _prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    if os.getppid() != parent:
+        os._exit(1)
 
 
 def _pump(stream, into) -> None:
@@ -29,7 +44,7 @@ def emulator(*args: str, timeout: float = 30.0, start_timeout: float = 60.0):
     # must outlive it to let the run stop the turntable; it ends when told (below)
     proc = subprocess.Popen([sys.executable, "-m", "rishw", "emulate", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=functools.partial(_end_with, os.getpid()))
     stderr: list[str] = []
     lines: queue.Queue = queue.Queue()
     threading.Thread(target=_pump, args=(proc.stderr, stderr.append), daemon=True).start()
