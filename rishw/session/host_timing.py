@@ -28,7 +28,7 @@ log = structlog.get_logger("rishw.session")
 
 READY_TIMEOUT_S = 10.0
 LATE_WRITE_NS = 50_000  # a write this long after its deadline is a late step (the target: 99 % within it)
-LAST_ACKS_S = 0.05  # at the end, the ACKs of the last writes are waited for this long (a frame each way)
+LAST_ACKS_S = 0.5  # at the end, the ACKs of the last writes are waited for this long (beside the stop)
 
 
 def step_cpus(settings: dict) -> list[int]:
@@ -82,16 +82,19 @@ class HostTimedSteps(TimedSteps):
                     except subprocess.TimeoutExpired:
                         raise RisError(f"the step process on CPU {cpu} did not end after the steps") from None
             finally:
-                self.close()
+                self.stop_processes()  # at once: what they wrote is read by close(), beside the table's stop
 
-    def close(self) -> None:
-        """The step processes ended, on every path (the run's end calls it too); what they wrote
-        before is still recorded, with its acknowledgement (an abort right after a write left
-        a switch the surface made unrecorded, and the samples after it on the step before)."""
+    def stop_processes(self) -> None:
         for proc in self._procs:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
+
+    def close(self) -> None:
+        """The step processes ended, on every path (the run's end calls it, with the port lock,
+        beside the turntable's stop); what they wrote before is still recorded, with its ACK (an
+        abort right after a write left a switch the surface made unrecorded)."""
+        self.stop_processes()
         if self._replies is not None and self.sent_ns:
             deadline = time.monotonic() + LAST_ACKS_S
             try:
@@ -99,6 +102,9 @@ class HostTimedSteps(TimedSteps):
                 while self.written and time.monotonic() < deadline:
                     time.sleep(LOOP_S)
                     self._collect(ended=True)
+                if self.written:
+                    log.warning("steps written and not acknowledged: what the surface shows is not known",
+                                steps=sorted(s.index for s in self.written.values()))
             except Exception as exc:  # noqa: BLE001 - the run is ending: said, never hiding why
                 log.warning("the step processes' last writes not all recorded", error=str(exc))
         for fd in self._commands:
