@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rishw import session
+from rishw import interrupts, session
 from rishw.store import read_run
 
 PRESETS = ("paper-direct", "paper-row-by-row", "paper-flip-budget")
@@ -35,9 +35,10 @@ def run(cfg, out: Path, log=print, progress=None, emulator_args: tuple[str, ...]
                          "lost_samples": s["lost_samples"], "ended": s["ended"], "run": str(result.path)})
             curves[s["plan"]] = _curve(result.path, cfg.link.offset_db(cfg.surface))
             log(f"{s['plan']:12s} done: {s['collapse_events']} collapse event(s), worst {s['worst_level_db']:.2f} dB")
-    (out / "compare.json").write_text(json.dumps(rows, indent=2) + "\n")
-    _figure(curves, out / "compare.png")
-    log(table(rows))
+    with interrupts.stopping("writing the comparison (the runs are complete, the turntable stopped)"):
+        (out / "compare.json").write_text(json.dumps(rows, indent=2) + "\n")
+        _figure(curves, out / "compare.png")
+        log(table(rows))
     return rows
 
 
