@@ -12,6 +12,7 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -191,25 +192,32 @@ def test_tcp_needs_the_token_and_loopback(tmp_path):
         stop(proc)
 
 
-def test_sigterm_mid_run_stops_the_table_completes_the_run_and_exits_0(tmp_path):
-    """Against a chamber started apart (as a real one is), so its truth outlives the daemon."""
+@contextmanager
+def _turning_apart(tmp_path: Path):
+    """A daemon against a chamber started apart (as a real one is), so its truth outlives the
+    daemon, with a session turning: (the daemon's process, its client, the backdoor, the item)."""
     config = tmp_path / "chamber.toml"
     with emulator("--chamber-config", str(config)) as (ep, _), BackdoorClient(ep["backdoor"]) as backdoor:
         proc = run_daemon("--config", str(config), "--socket", str(tmp_path / "d.sock"), "--runs",
-                           str(tmp_path / "runs"))
+                          str(tmp_path / "runs"))
         try:
             client = ready(proc, tmp_path / "d.sock")
-            client.submit(session=SESSION | {"to_deg": 60.0})
+            item = client.submit(session=SESSION | {"to_deg": 60.0})
             client.start()
             turning(client, backdoor)
-            t0 = time.monotonic()
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(timeout=30)
-            assert proc.returncode == 0, proc.stderr_text()
-            assert time.monotonic() - t0 < 5.0
-            assert not backdoor.call("turntable")["moving"]
+            yield proc, client, backdoor, item
         finally:
             stop(proc)
+
+
+def test_sigterm_mid_run_stops_the_table_completes_the_run_and_exits_0(tmp_path):
+    with _turning_apart(tmp_path) as (proc, client, backdoor, _):
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+        assert proc.returncode == 0, proc.stderr_text()
+        assert time.monotonic() - t0 < 5.0
+        assert not backdoor.call("turntable")["moving"]
     (run,) = [p for p in (tmp_path / "runs").iterdir() if p.is_dir()]
     assert (run / "summary.json").exists(), "the run's files are complete"
     assert not (tmp_path / "d.sock").exists()
@@ -217,14 +225,14 @@ def test_sigterm_mid_run_stops_the_table_completes_the_run_and_exits_0(tmp_path)
 
 def _run_process(daemon_pid: int) -> int:
     """The daemon's `rishw run` process (from /proc: no pgrep needed)."""
-    for stat in Path("/proc").glob("[0-9]*/stat"):
+    for status in Path("/proc").glob("[0-9]*/stat"):
         try:
-            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
-            cmdline = (stat.parent / "cmdline").read_bytes().split(b"\0")
+            ppid = int(status.read_text().rsplit(")", 1)[1].split()[1])
+            cmdline = (status.parent / "cmdline").read_bytes().split(b"\0")
         except (OSError, IndexError, ValueError):
             continue  # ended meanwhile
         if ppid == daemon_pid and b"run" in cmdline[1:4]:
-            return int(stat.parent.name)
+            return int(status.parent.name)
     raise AssertionError("no run process")
 
 
@@ -235,26 +243,16 @@ def test_an_abort_of_a_hung_run_kills_it_and_the_daemon_says_how_the_table_stand
     and the queue blocked for good)."""
     from rishw.daemon.worker import ABORT_WAIT_S
 
-    config = tmp_path / "chamber.toml"
-    with emulator("--chamber-config", str(config)) as (ep, _), BackdoorClient(ep["backdoor"]) as backdoor:
-        proc = run_daemon("--config", str(config), "--socket", str(tmp_path / "d.sock"), "--runs",
-                          str(tmp_path / "runs"))
-        try:
-            client = ready(proc, tmp_path / "d.sock")
-            item = client.submit(session=SESSION | {"to_deg": 60.0})
-            client.start()
-            turning(client, backdoor)
-            os.kill(_run_process(proc.pid), signal.SIGSTOP)
-            t0 = time.monotonic()
-            assert client.abort() == {"aborted": True}
-            done = client.wait(item["id"], timeout_s=ABORT_WAIT_S + 30)
-            assert ABORT_WAIT_S <= time.monotonic() - t0 < ABORT_WAIT_S + 15
-            assert done["ended"].startswith("aborted (failed: rishw run exited -9; turntable standing at"), done
-            assert "0x8130" in done["ended"] or "heartbeat" in done["ended"], done
-            assert not backdoor.call("turntable")["moving"]
-            assert "its process killed" in proc.stderr_text()
-        finally:
-            stop(proc)
+    with _turning_apart(tmp_path) as (proc, client, backdoor, item):
+        os.kill(_run_process(proc.pid), signal.SIGSTOP)
+        t0 = time.monotonic()
+        assert client.abort() == {"aborted": True}
+        done = client.wait(item["id"], timeout_s=ABORT_WAIT_S + 30)
+        assert ABORT_WAIT_S <= time.monotonic() - t0 < ABORT_WAIT_S + 15
+        assert done["ended"].startswith("aborted (failed: rishw run exited -9; turntable standing at"), done
+        assert "0x8130" in done["ended"] or "heartbeat" in done["ended"], done
+        assert not backdoor.call("turntable")["moving"]
+        assert "its process killed" in proc.stderr_text()
 
 
 def test_the_client_commands(daemon, tmp_path):
