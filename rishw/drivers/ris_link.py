@@ -79,6 +79,7 @@ class RisLink:
         self.events: deque[fp.Latched] = deque(maxlen=4096)  # LATCHED notifications, oldest first
         self._decoder = fp.StreamDecoder()
         self._inbox: list[fp.Message] = []
+        self.foreign: set[int] = set()  # seqs of frames another process writes (host timing): replies kept
         self.rx_ns = 0  # CLOCK_MONOTONIC of the last read from the port
         self._seq = int(time.monotonic_ns() // 1000) & 0xFFFF  # not 0 after every restart of the host
         self.log = log.bind(port=url)
@@ -187,13 +188,19 @@ class RisLink:
         while True:
             for msg in self._inbox:
                 if msg.seq == seq:
-                    self._inbox.clear()  # anything else is a late duplicate of an answered request
+                    self._forget_answered()
                     return msg
-            self._inbox.clear()
+            self._forget_answered()
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return None
             self._receive(remaining)
+
+    def _forget_answered(self) -> None:
+        """Drop what waits in the inbox but the replies to other writers' frames: anything else
+        is a late duplicate of an answered request (a TIME exchange dropped the ACK of a step
+        process's last write, which the end of a run then waited for in vain)."""
+        self._inbox = [m for m in self._inbox if m.seq in self.foreign] if self.foreign else []
 
     def poll_replies(self, seqs) -> dict:
         """Read what has arrived and return the replies to the given seqs (frames another process

@@ -167,17 +167,25 @@ class DeviceTimedSteps(TimedSteps):
         with self.lock:  # the instant is taken with the port held: waiting for it makes no step late
             at_ns = max(batch[0].planned_ns, soonest_booking_ns(), self.last_booked_ns)
             try:
-                seq = self.ris.schedule(round(fit.device_us(at_ns)), rows).seq
-            except RisNakError as exc:
-                if exc.code != fp.NakCode.TIME_PAST:
-                    raise
-                # the request reached the device after its instant (a retransmission, a stall):
-                # booked again, further ahead, and counted late; never dropped
-                at_ns = time.monotonic_ns() + int(3 * MIN_LEAD_S * 1e9)
-                seq = self.ris.schedule(round(fit.device_us(at_ns)), rows).seq
-                log.warning("step booked too late for the device; booked again", step=batch[0].index)
+                try:
+                    seq = self.ris.schedule(round(fit.device_us(at_ns)), rows).seq
+                except RisNakError as exc:
+                    if exc.code != fp.NakCode.TIME_PAST:
+                        raise
+                    # the request reached the device after its instant (a retransmission, a stall):
+                    # booked again, further ahead, and counted late; never dropped
+                    at_ns = time.monotonic_ns() + int(3 * MIN_LEAD_S * 1e9)
+                    seq = self.ris.schedule(round(fit.device_us(at_ns)), rows).seq
+                    log.warning("step booked too late for the device; booked again", step=batch[0].index)
+            except KeyboardInterrupt:  # a signal mid-request: it may reach the device and latch before the cancel
+                if self.ris.sending_seq is not None:
+                    self._booked(batch, self.ris.sending_seq, at_ns)
+                raise
+        self._booked(batch, seq, at_ns)
+
+    def _booked(self, batch: list, seq: int, at_ns: int) -> None:
         self.last_booked_ns = at_ns  # the next booking is not for an earlier instant
-        t_us = round(fit.device_us(at_ns))
+        t_us = round(self.ris.clock.device_us(at_ns))
         for step in batch:
             step.late = step.late or at_ns > step.planned_ns
             step.seq, step.scheduled_ns, step.scheduled_us = seq, at_ns, t_us

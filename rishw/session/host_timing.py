@@ -69,6 +69,7 @@ class HostTimedSteps(TimedSteps):
         for step, frame in zip(self.steps, prepared):
             step.seq = frame.seq
             self.prepared[step.index] = frame
+        self.ris.foreign = {frame.seq for frame in prepared}  # their ACKs outlive the clock keeper's TIME
         self._start()
 
     def execute(self, deadline_s: float) -> None:
@@ -113,6 +114,7 @@ class HostTimedSteps(TimedSteps):
         if self._replies is not None:
             self._replies.close()
         self._procs, self._commands, self._replies = [], [], None
+        self.ris.foreign = set()
 
     def _start(self) -> None:
         """A step process on each CPU, all writing to the port and answering on one pipe, and the
@@ -133,7 +135,7 @@ class HostTimedSteps(TimedSteps):
                     self._procs.append(subprocess.Popen(
                         [sys.executable, "-m", "rishw.realtime.step_process", str(fd), str(cmd_r), str(rep_w),
                          str(shared), str(cpu)], pass_fds=(fd, cmd_r, rep_w, shared), env=env,
-                        start_new_session=True))  # a terminal's Ctrl-C is the session's to handle
+                        process_group=0))  # a terminal's Ctrl-C is the session's to handle
                 finally:
                     os.close(cmd_r)
         finally:
