@@ -25,7 +25,7 @@ _prctl = ctypes.CDLL(None, use_errno=True).prctl  # looked up here: the child on
 
 def _end_with(parent: int) -> None:
     """In the child before exec: SIGTERM when the process that started it dies (a kill -9 of
-    `rishw run --emulated`, of a test run), which the group's signal did before it had a session
+    `rishw run --emulated`, of a test run), which the group's signal did before it had a group
     of its own; at once if that process is gone already."""
     _prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     if os.getppid() != parent:
@@ -40,11 +40,13 @@ def _pump(stream, into) -> None:
 
 @contextmanager
 def emulator(*args: str, timeout: float = 30.0, start_timeout: float = 60.0):
-    # a session of its own: a terminal's Ctrl-C goes to the whole process group, and the chamber
-    # must outlive it to let the run stop the turntable; it ends when told (below)
+    # a process group of its own: a terminal's Ctrl-C goes to the whole foreground group, and the
+    # chamber must outlive it to let the run stop the turntable; it ends when told (below). Not a
+    # session of its own: with autogroup scheduling a session is a CPU share of its own, which
+    # changes what a busy host gives the run (loaded suite runs then had heartbeat trips)
     proc = subprocess.Popen([sys.executable, "-m", "rishw", "emulate", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-                            start_new_session=True, preexec_fn=functools.partial(_end_with, os.getpid()))
+                            process_group=0, preexec_fn=functools.partial(_end_with, os.getpid()))
     stderr: list[str] = []
     lines: queue.Queue = queue.Queue()
     threading.Thread(target=_pump, args=(proc.stderr, stderr.append), daemon=True).start()

@@ -37,7 +37,7 @@ def finalize_apart(path: Path, offset_db: float, title: str) -> str | None:
     try:
         out = subprocess.run([sys.executable, "-m", "rishw.session.finalize", str(path), "--offset-db",
                               repr(offset_db), "--title", title], capture_output=True, text=True, timeout=TIMEOUT_S,
-                             start_new_session=True)  # a terminal's Ctrl-C is the run's to handle
+                             process_group=0)  # a terminal's Ctrl-C is the run's to handle
     except (OSError, subprocess.TimeoutExpired) as exc:
         return str(exc)
     return None if out.returncode == 0 else (out.stderr.strip().splitlines() or ["exit %d" % out.returncode])[-1]
