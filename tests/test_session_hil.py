@@ -262,8 +262,9 @@ def test_a_run_on_the_serial_positioner_switches_on_its_angles(tmp_path):
     assert s["ended"] == "done" and s["steps_latched"] == 16 and len(on_time) >= 8, s["ended"]
     angle_error = np.abs(true_angle - [st["angle_deg"] for st in on_time])
     # 0.1 deg readings stamped at the middle of their 11 ms round trip at 9600 baud (when the
-    # controller samples within it is not published): 4-37 mdeg, median 19 (idle, 2026-12-18)
-    assert np.median(angle_error) <= 0.04 and np.max(angle_error) <= 0.15, angle_error
+    # controller samples within it is not published): 4-37 mdeg, median 19, idle; 7-261 mdeg,
+    # median 38, beside two CPU hogs (2026-12-18). Switched on its angles, not never
+    assert np.median(angle_error) <= 0.1 and np.max(angle_error) <= 0.5, angle_error
 
 
 def test_an_emulated_chamber_keeps_the_configs_settings_but_not_its_instruments(tmp_path):
