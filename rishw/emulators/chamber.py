@@ -85,6 +85,8 @@ class Chamber:
         self.ris_tcp = TcpPort()
         self.ris = RisFrontend(self.ris_device, [self.ris_pty, self.ris_tcp], s.baud, s.processing_delay_s, s.seed)
         self.positioner = PositionerFrontend(self.world.axis, PtyPort(os.path.join(self.runtime_dir, "positioner")))
+        # the same controller's set-up behind a serial-to-Ethernet bridge (its faults: the pty's)
+        self.positioner_tcp = PositionerFrontend(self.world.axis, TcpPort())
         channel = f"rishw-emu-{os.getpid()}-{id(self)}"
         self.can_adapters = [SlcanAdapter(PtyPort(os.path.join(self.runtime_dir, "can")), channel, CAN_BITRATE),
                              SlcanAdapter(TcpPort(), channel, CAN_BITRATE)]
@@ -109,6 +111,7 @@ class Chamber:
         self._motion.start()
         self.ris.start()
         self.positioner.start()
+        self.positioner_tcp.start()
         for adapter in self.can_adapters:
             adapter.start()
         self.powermeter.start()
@@ -120,6 +123,7 @@ class Chamber:
             timer.cancel()
         self.backdoor.stop()
         self.positioner.stop()
+        self.positioner_tcp.stop()
         self.powermeter.stop()
         for adapter in self.can_adapters:
             adapter.stop()
@@ -136,7 +140,8 @@ class Chamber:
                 "turntable_can": {"interface": "slcan", "channel": self.can_adapters[0].port.address,
                                   "channel_tcp": self.can_adapters[1].port.address, "bitrate": CAN_BITRATE,
                                   "node_id": DRIVE_NODE_ID, "counts_per_deg": self.world.axis.limits.counts_per_deg},
-                "turntable_serial": self.positioner.port.address, "powermeter": self.powermeter.resource,
+                "turntable_serial": self.positioner.port.address,
+                "turntable_serial_tcp": self.positioner_tcp.port.address, "powermeter": self.powermeter.resource,
                 "backdoor": self.backdoor.address,
                 "pid": os.getpid()}
 

@@ -42,7 +42,7 @@ def sections_from_endpoints(ep: dict, turntable: str = "can") -> dict[str, dict]
     # worker that a busy host delays by up to hundreds of ms, which no real link does (docs/architecture.md)
     tt = ({"kind": "can", "interface": can["interface"], "channel": can["channel_tcp"], "bitrate": can["bitrate"],
            "node_id": can["node_id"], "counts_per_deg": can["counts_per_deg"]} if turntable == "can"
-          else {"kind": "serial", "port": ep["turntable_serial"]})
+          else {"kind": "serial", "port": ep["turntable_serial_tcp"]})
     return {"ris": {"port": ep["ris_tcp"], "baud": ep["ris_baud"], "processing_delay_s": ep["ris_processing_delay_s"]},
             "turntable": tt,
             "powermeter": {"resource": ep["powermeter"]}}
