@@ -108,6 +108,25 @@ def test_port_that_stays_away_is_a_clear_error(chamber):
         assert ris.table_crc() == ris.crc_of(TABLES[0]), "the failed write left the old table, and the host knows it"
 
 
+def test_a_port_lost_while_failing_fast_is_an_error_at_once_for_every_caller(chamber):
+    """A run fails fast: the clock keeper's TIME exchange, a request and a poll each raise at
+    once instead of reopening the port for reconnect_s; afterwards the port is reopened again."""
+    endpoints, backdoor = chamber
+    with RisController(endpoints["ris_tcp"], reconnect_s=5.0) as ris:
+        ris.write_table(TABLES[0])
+        with ris.failing_fast():
+            backdoor.call("unplug")
+            for call in (lambda: ris.exchange_time(1), lambda: ris.write_table(TABLES[1]),
+                         lambda: ris.poll_events(0.1)):
+                started = time.monotonic()
+                with pytest.raises(RisConnectionError, match=f"{endpoints['ris_tcp']}.*lost.*check"):
+                    call()
+                assert time.monotonic() - started < 1.0
+        backdoor.call("plug")
+        ris.write_table(TABLES[1])
+        host_knows_the_truth(ris, backdoor)
+
+
 def test_brown_out_is_detected_and_repaired(chamber):
     endpoints, backdoor = chamber
     with RisController(endpoints["ris"]) as ris:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections import deque
+from contextlib import contextmanager
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -73,6 +74,7 @@ class RisLink:
         self.baudrate = baudrate
         self.retries = retries
         self.reconnect_s = reconnect_s
+        self.fail_fast = False  # a lost port is an error at once, not reopened (failing_fast)
         self._timeout_s = timeout_s
         self.longest_reply = 64  # bytes on the wire; the controller's geometry sets it (RisController)
         self.port: serial.SerialBase | None = None
@@ -109,7 +111,26 @@ class RisLink:
             raise RisConnectionError(f"RIS controller at {self.url}: the port opened but cannot be written ({exc})") \
                 from None
 
+    @contextmanager
+    def failing_fast(self):
+        """Within the block a lost port is an error at once for every caller, never reopened
+        within reconnect_s: a run cannot wait seconds on its link while the table turns (an
+        unplug mid-run turned the table 5 s on: the clock keeper reopened the port under the
+        lock the run's next booking waited for)."""
+        self.fail_fast = True
+        try:
+            yield self
+        finally:
+            self.fail_fast = False
+
+    def _lost(self, why: Exception) -> RisConnectionError:
+        self.close()
+        return RisConnectionError(f"RIS controller at {self.url}: the port was lost ({why}); check the cable or the "
+                                  f"bridge")
+
     def _reconnect(self, why: Exception) -> None:
+        if self.fail_fast:
+            raise self._lost(why) from None
         self.log.warning("ris port lost, reconnecting", error=str(why), within_s=self.reconnect_s)
         self.close()
         deadline = time.monotonic() + self.reconnect_s
@@ -217,9 +238,7 @@ class RisLink:
         try:
             self._receive(wait_s)
         except (serial.SerialException, OSError) as exc:
-            self.close()
-            raise RisConnectionError(f"RIS controller at {self.url}: the port was lost ({exc}); check the cable "
-                                     f"or the bridge") from None
+            raise self._lost(exc) from None
 
     def port_fd(self) -> int:
         """The port's file descriptor, for a process that writes to it (serial, pty or socket://)."""

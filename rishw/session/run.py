@@ -79,6 +79,10 @@ class Run:
 
     # ------------------------------------------------------------------ the whole run
     def execute(self) -> RunResult:
+        with self.inst.ris.failing_fast():  # a lost RIS port ends the run at once, never reopened as the table turns
+            return self._execute()
+
+    def _execute(self) -> RunResult:
         self.plan = self._check()
         fit = self._fit = AngleFit(self.spec.speed_deg_s, velocity_noise_deg_s=self.turntable.velocity_noise_deg_s)
         listener = self._position_listener(fit)
