@@ -210,14 +210,45 @@ def test_host_timing_writes_each_step_on_its_deadline(chamber, tmp_path):
     assert np.median(error_us) <= 1000, error_us
     # on time but for what the host took from the step process, which no process can prevent: a
     # VM's vCPU taken by the hypervisor, seen here 1-64 ms now and then (cpu_lost_us: not running
-    # between its wake-up and the write; stolen_us: the steal on its CPU from its last sleep on)
-    late = [(st["index"], st["lateness_us"], st["cpu_lost_us"], st["stolen_us"], st["handover_lead_us"])
-            for st in steps if st["lateness_us"] - max(st["cpu_lost_us"], st["stolen_us"]) >= 1000]
-    assert not late, f"the step process wrote late (step, lateness, CPU lost, stolen, handed over ahead, us): {late}"
+    # between its wake-up and the write; stolen_us: the steal on its CPU from its last sleep on, in
+    # 10 ms ticks; woke_late_us: woken late, under SCHED_FIFO, and the twin did not write it
+    # either: the whole VM paused, seen here 9.3 ms with no tick of steal)
+    fifo = not any("SCHED_FIFO" in p["missing"] for p in s["step_processes"])
+    late = [(st["index"], st["lateness_us"], st["woke_late_us"], st["cpu_lost_us"], st["stolen_us"],
+             st["handover_lead_us"]) for st in steps
+            if st["lateness_us"] - max((st["woke_late_us"] if fifo else 0) + st["cpu_lost_us"], st["stolen_us"]) >= 1000]
+    assert not late, ("the step process wrote late (step, lateness, woke late, CPU lost, stolen, handed over "
+                      f"ahead, us): {late}")
     assert np.all(np.diff([e["host_ns"] for e in latches]) > 0), "in order"
     true_angle = np.array(backdoor.call("angles", times_ns=[e["host_ns"] for e in latches])["angles_deg"])
     assert np.median(np.abs(true_angle - [st["angle_deg"] for st in steps])) <= ANGLE_MEDIAN_DEG
     assert s["collapse_events"] == 0
+
+
+def test_a_switch_whose_write_was_never_reported_is_recorded_from_its_ack(chamber, tmp_path, monkeypatch):
+    """The ACK is the switch: a step process ended between its write and its report (at the end
+    of a run, a signal's kill) left that switch unrecorded and, mid-run, the run waiting on it."""
+    from rishw.session.host_timing import HostTimedSteps
+
+    unreported = {7, 15}
+    reported = HostTimedSteps._reported
+    monkeypatch.setattr(HostTimedSteps, "_reported",
+                        lambda self, msg: None if msg.get("k") in unreported else reported(self, msg))
+    inst, backdoor = chamber
+    before = backdoor.call("latches")["count"]
+    result = run(SessionSpec(name="t", timing="host", clock_history_s=HISTORY_S), config.load(None), inst, tmp_path)
+    s = result.summary
+    assert s["ended"] == "done" and s["steps_latched"] == 16
+    steps = s["steps_detail"]
+    latches = {e["seq"]: e for e in backdoor.call("latches", since=before)["latches"]}
+    for st in steps:
+        assert st["seq"] in latches, st["index"]  # every step the run records as switched, switched
+        assert (st["write_ns"] is None) == (st["index"] in unreported)
+    # each recorded latch is the device's own: the ACK's t_us, through the clock fit, on the true one
+    error_us = [abs(st["latched_ns"] - latches[st["seq"]]["host_ns"]) / 1e3 for st in steps]
+    assert max(error_us) <= 1000, error_us
+    said = [e for e in read_run(result.path)["streams"]["events"] if "never reported" in e.get("event", "")]
+    assert len(said) == 1 and said[0]["steps"] == sorted(unreported), said
 
 
 def test_a_controller_without_the_timed_latch_queue_is_host_timed_by_default(tmp_path):

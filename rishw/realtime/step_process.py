@@ -15,14 +15,17 @@ replaces its deadline; `{"end": true}` ends it), sleeps to each deadline less SP
 rest (bounded: never more than SPIN_S under SCHED_FIFO), and writes the frame with one
 os.write, `lead_ns` early (the frame's wire time and the device's processing, so the latch, not
 the write, lands on the deadline). Its writer answers `{"k", "write_ns", "late_ns",
-"received_ns", "cpu_lost_ns", "stolen_ns", "cpu", "took_over"}` for each step, in one write to
-the shared reply pipe (a line is under PIPE_BUF: the two never interleave). A late write says
-why: `received_ns` is when its last command arrived (the session handed it over late);
-`cpu_lost_ns` the time between the wake-up and the write that this process, spinning, did not
-run (its CPU time against the wall: the CPU was taken, in a VM by the hypervisor, whose steal
-the kernel keeps out of a task's CPU time); `stolen_ns` the hypervisor's steal on this process's
-CPU from its last sleep to the write (/proc/stat, in whole ticks of 10 ms: a late wake-up no
-process can prevent). A step already late is still written, at once, and its lateness reported.
+"received_ns", "woke_late_ns", "cpu_lost_ns", "stolen_ns", "cpu", "took_over"}` for each step,
+in one write to the shared reply pipe (a line is under PIPE_BUF: the two never interleave). A
+late write says why: `received_ns` is when its last command arrived (the session handed it over
+late); `woke_late_ns` how much later than it asked for (or than it had the step) its writer woke,
+which under SCHED_FIFO only the host makes (and the twin did not write it first: neither ran,
+the whole VM paused, as traced here; docs/session.md); `cpu_lost_ns` the time between the
+wake-up and the write that this process, spinning, did not run (its CPU time against the wall:
+the CPU was taken, in a VM by the hypervisor, whose steal the kernel keeps out of a task's CPU
+time); `stolen_ns` the hypervisor's steal on this process's CPU from its last sleep to the write
+(/proc/stat, in whole ticks of 10 ms: a late wake-up no process can prevent). A step already
+late is still written, at once, and its lateness reported.
 Deadlines are absolute CLOCK_MONOTONIC instants from the session's one origin: nothing
 accumulates.
 
@@ -158,6 +161,7 @@ class StepWriter:
         """Woken for step k: claim it and spin, or write it if it is still unwritten."""
         woke_ns, woke_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
         step = self.pending[k]
+        woke_late_ns = max(0, woke_ns - max(self.due_ns(k), step.received_ns))
         if step.mine is None:
             step.mine, next_k = self.shared.claim(k)
             if next_k > k or not step.mine:
@@ -185,6 +189,7 @@ class StepWriter:
             next_k = self.shared.next
         for j, done, write_ns, cpu_ns in replies:
             self.reply({"k": j, "write_ns": write_ns, "late_ns": write_ns - done.at_ns, "received_ns": done.received_ns,
+                        "woke_late_ns": woke_late_ns,
                         "cpu_lost_ns": max(0, (write_ns - woke_ns) - (cpu_ns - woke_cpu_ns)),
                         "stolen_ns": self.steal.now_ns() - slept_steal_ns, "cpu": self.cpu,
                         "took_over": not done.mine})

@@ -52,6 +52,8 @@ class HostTimedSteps(TimedSteps):
         self.cpus = cpus or step_cpus({})
         self.prepared = {}
         self.sent_ns: dict[int, int] = {}  # k -> the deadline last handed over
+        self.write_at_ns: dict[int, int] = {}  # k -> the write instant last handed over (the deadline less the lead)
+        self.ended_ns: int | None = None  # when the step processes were ended
         self.written: dict[int, object] = {}  # seq -> step, written and not yet acknowledged
         self._procs: list[subprocess.Popen] = []
         self._commands: list[int] = []  # each step process's command pipe
@@ -86,6 +88,8 @@ class HostTimedSteps(TimedSteps):
                 self.stop_processes()  # at once: what they wrote is read by close(), beside the table's stop
 
     def stop_processes(self) -> None:
+        if self.ended_ns is None and self._procs:
+            self.ended_ns = time.monotonic_ns()
         for proc in self._procs:
             if proc.poll() is None:
                 proc.kill()
@@ -100,12 +104,17 @@ class HostTimedSteps(TimedSteps):
             deadline = time.monotonic() + LAST_ACKS_S
             try:
                 self._collect(ended=True)
-                while self.written and time.monotonic() < deadline:
+                while (self.written or self._maybe_written()) and time.monotonic() < deadline:
                     time.sleep(LOOP_S)
                     self._collect(ended=True)
                 if self.written:
                     log.warning("steps written and not acknowledged: what the surface shows is not known",
                                 steps=sorted(s.index for s in self.written.values()))
+                unreported = [s.index for s in self.steps if s.latched_us is not None and s.write_ns is None]
+                if unreported:
+                    log.warning("steps acknowledged whose writes were never reported (a step process ended "
+                                "between its write and its report): switched, the write instants not known",
+                                steps=unreported)
             except Exception as exc:  # noqa: BLE001 - the run is ending: said, never hiding why
                 log.warning("the step processes' last writes not all recorded", error=str(exc))
         for fd in self._commands:
@@ -201,10 +210,13 @@ class HostTimedSteps(TimedSteps):
             self._send({"k": step.index, "deadline_ns": step.planned_ns, "lead_ns": lead,
                         "frame": self.prepared[step.index].frame.hex()})
             self.sent_ns[step.index] = step.scheduled_ns = step.planned_ns
+            self.write_at_ns[step.index] = step.planned_ns - lead
 
     def _collect(self, ended: bool = False) -> None:
         """What the step processes wrote, and the controller's ACKs of it (`ended`: they were
-        ended, so the end of their pipe is expected)."""
+        ended, so the end of their pipe is expected). The ACK is the switch: one may be read
+        before its write's report (a step process not run between the two), or without one (a
+        step process ended between them)."""
         while select.select([self._replies], [], [], 0)[0]:
             chunk = self._replies.read(65536)
             if not chunk:
@@ -214,23 +226,37 @@ class HostTimedSteps(TimedSteps):
             self._buffer += chunk
             *lines, self._buffer = self._buffer.split(b"\n")
             for raw in lines:
-                msg = json.loads(raw)
-                if "error" in msg:
-                    raise RisError(f"a step process stopped: {msg['error']}")
-                step = self.steps[msg["k"]]
-                if step.write_ns is not None:  # the shared `next` rules it out: a bug, said loudly
-                    raise RisError(f"step {step.index} was written twice")
-                step.write_ns, step.write_late_ns = msg["write_ns"], msg["late_ns"]
-                step.handover_lead_ns = msg["write_ns"] - msg["late_ns"] - msg["received_ns"]
-                step.cpu_lost_ns, step.stolen_ns = msg["cpu_lost_ns"], msg["stolen_ns"]
-                step.write_cpu, step.took_over = msg["cpu"], msg["took_over"]
-                step.late = step.late or msg["late_ns"] > LATE_WRITE_NS
-                self.written[step.seq] = step
-        for seq, reply in self.ris.poll_replies(self.written).items():
-            step = self.written.pop(seq)
+                self._reported(json.loads(raw))
+        handed = {s.seq: s for s in self.steps[self.first:] if s.index in self.sent_ns and s.latched_us is None}
+        for seq, reply in self.ris.poll_replies(handed).items():
+            step = handed[seq]
+            self.written.pop(seq, None)
             if not hasattr(reply, "t_us"):
                 raise RisError(f"step {step.index}: the controller refused its frame ({reply})")
             step.latched_us = reply.t_us
             step.latched_ns = self.ris.clock.host_ns(reply.t_us)
             self.ris.table = self.run.plan.steps[step.plan_index].table  # acknowledged: the surface shows it
             self.run.on_latched(step)
+
+    def _reported(self, msg: dict) -> None:
+        """A step process's report of a write (or of why it stopped)."""
+        if "error" in msg:
+            raise RisError(f"a step process stopped: {msg['error']}")
+        step = self.steps[msg["k"]]
+        if step.write_ns is not None:  # the shared `next` rules it out: a bug, said loudly
+            raise RisError(f"step {step.index} was written twice")
+        step.write_ns, step.write_late_ns = msg["write_ns"], msg["late_ns"]
+        step.handover_lead_ns = msg["write_ns"] - msg["late_ns"] - msg["received_ns"]
+        step.woke_late_ns, step.cpu_lost_ns = msg["woke_late_ns"], msg["cpu_lost_ns"]
+        step.stolen_ns = msg["stolen_ns"]
+        step.write_cpu, step.took_over = msg["cpu"], msg["took_over"]
+        step.late = step.late or msg["late_ns"] > LATE_WRITE_NS
+        if step.latched_us is None:
+            self.written[step.seq] = step
+
+    def _maybe_written(self) -> bool:
+        """Whether a step was due before the step processes ended and neither reported nor
+        acknowledged: it may have been written (its ACK is waited for, up to LAST_ACKS_S)."""
+        return self.ended_ns is not None and any(
+            self.write_at_ns[s.index] <= self.ended_ns and s.write_ns is None and s.latched_us is None
+            for s in self.steps[self.first:] if s.index in self.write_at_ns)

@@ -30,6 +30,7 @@ class StepRecord:
     write_ns: int | None = None  # host timing: when the frame was written
     write_late_ns: int | None = None  # and how late against its write deadline (the instant less the lead)
     handover_lead_ns: int | None = None  # how long before its write deadline the step process had it
+    woke_late_ns: int | None = None  # how much later the step process woke than it asked to (the host's doing)
     cpu_lost_ns: int | None = None  # the time the step process was not running, from its wake-up to the write
     stolen_ns: int | None = None  # the hypervisor's steal on its CPU from its last sleep to the write (10 ms ticks)
     write_cpu: int | None = None  # the CPU of the step process that wrote it
@@ -53,6 +54,7 @@ class StepRecord:
         if self.write_late_ns is not None:
             data["lateness_us"] = self.write_late_ns / 1e3
             data["handover_lead_us"] = self.handover_lead_ns / 1e3
+            data["woke_late_us"] = self.woke_late_ns / 1e3
             data["cpu_lost_us"] = self.cpu_lost_ns / 1e3
             data["stolen_us"] = self.stolen_ns / 1e3
         return data

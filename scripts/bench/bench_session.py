@@ -155,10 +155,11 @@ def main() -> None:
                                          [s["scheduled_ns"] for s in steps], [s["angle_deg"] for s in steps], late,
                                          [s["seq"] for s in steps], lost)
                 if timing == "host":  # why the latest writes were late (docs/session.md)
-                    worst = sorted(steps, key=lambda s: -s["lateness_us"])[:3]
+                    worst = sorted((s for s in steps if "lateness_us" in s), key=lambda s: -s["lateness_us"])[:3]
                     print("    latest writes      " + ", ".join(
                         f"#{s['index']} {s['lateness_us']:.0f} us (handed over {s['handover_lead_us'] / 1e3:.0f} ms "
-                        f"ahead, CPU {s['write_cpu']} lost {s['cpu_lost_us']:.0f}, stolen {s['stolen_us']:.0f})"
+                        f"ahead, CPU {s['write_cpu']} woke {s['woke_late_us']:.0f} late, lost {s['cpu_lost_us']:.0f}, "
+                        f"stolen {s['stolen_us']:.0f})"
                         for s in worst))
                     cpus = collections.Counter(s["write_cpu"] for s in steps)
                     print("    written by         " + ", ".join(f"CPU {c}: {n}" for c, n in sorted(cpus.items()))
