@@ -81,7 +81,7 @@ def test_a_signal_as_the_instruments_close_does_not_turn_a_run_into_an_abort(mon
     import rishw.session as session
 
     class Instruments:
-        turntable = types.SimpleNamespace(stopped_on_exit=True)
+        turntable = types.SimpleNamespace(how_it_stands="turntable stopped")
 
         def __enter__(self):
             return self

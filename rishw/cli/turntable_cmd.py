@@ -112,8 +112,7 @@ def cmd_turntable(args) -> int:
                 _act(tt, args)
                 print(f"at {tt.status().angle_deg:.3f} deg")
         except Interrupted as exc:
-            stopped = "turntable stopped" if tt.stopped_on_exit else "turntable NOT confirmed stopped: check it"
-            print(f"rishw turntable: {exc.signal_name}: {stopped}", file=sys.stderr)
+            print(f"rishw turntable: {exc.signal_name}: {tt.how_it_stands}", file=sys.stderr)
             return exc.exit_code
     return 0
 

@@ -28,19 +28,14 @@ def chamber(cfg, emulated: bool = False, emulator_args: tuple[str, ...] = ()):
             sections = sections_of(cfg)
         inst = stack.enter_context(connect(sections))
         try:
-            yield inst, sections, endpoints
+            try:
+                yield inst, sections, endpoints
+            finally:
+                with interrupts.stopping("closing the instruments"):
+                    stack.close()
         except interrupts.Interrupted as exc:
-            _close(stack)
-            exc.stopped = ("turntable stopped" if inst.turntable.stopped_on_exit
-                           else "turntable NOT confirmed stopped: check it")
+            exc.stopped = inst.turntable.how_it_stands
             raise
-        finally:
-            _close(stack)
-
-
-def _close(stack: ExitStack) -> None:
-    with interrupts.stopping("closing the instruments"):
-        stack.close()
 
 
 def run(spec: SessionSpec, cfg, inst: Instruments, runs_root: Path, sections: dict | None = None,

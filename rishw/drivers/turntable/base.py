@@ -184,6 +184,11 @@ class Turntable(ABC):
     speed_presets: tuple[float, ...] | None = None  # the only speeds it turns at, if it has presets
     velocity_noise_deg_s = 0.0  # how far its velocity readings stray at a constant speed (a coarse encoder)
 
+    @property
+    def how_it_stands(self) -> str:
+        """What a command or run ended by a signal says of the table, after the block's stop."""
+        return "turntable stopped" if self.stopped_on_exit else "turntable NOT confirmed stopped: check it"
+
     def stop_safely(self) -> bool:
         """stop(), or quick_stop() if that fails; never raises. True if the stop was confirmed."""
         try:
