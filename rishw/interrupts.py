@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import signal
 import sys
+import threading
 from contextlib import contextmanager
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -33,7 +34,7 @@ class Interrupted(KeyboardInterrupt):
         return 128 + self.signum
 
 
-_state = {"stopping": [], "estop": False}
+_state = {"stopping": [], "estop": False, "held": 0, "pending": None}
 
 
 @contextmanager
@@ -45,6 +46,25 @@ def stopping(doing: str = "stopping the turntable"):
         yield
     finally:
         _state["stopping"].pop()
+
+
+@contextmanager
+def held():
+    """Within the block (the main thread's read off a port and its decoding), a first signal is
+    held and raised as the block ends: what was read is kept first (a Ctrl-C between a read and
+    its decoding lost the LATCHED report of a switch the surface made). Other threads' blocks
+    hold nothing: a signal is the main thread's."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    _state["held"] += 1
+    try:
+        yield
+    finally:
+        _state["held"] -= 1
+        if not _state["held"] and _state["pending"] is not None:
+            signum, _state["pending"] = _state["pending"], None
+            raise Interrupted(signum)
 
 
 def estop_asked() -> bool:
@@ -69,11 +89,15 @@ def signals_raise(signals=SIGNALS):
                 pass  # a hung-up terminal
             return
         raised.append(signum)
+        if _state["held"]:
+            _state["pending"] = signum  # raised as the held block ends
+            return
         raise Interrupted(signum)
 
     previous = {sig: signal.signal(sig, handler) for sig in signals}
     try:
         yield
     finally:
+        _state["pending"] = None
         for sig, old in previous.items():
             signal.signal(sig, old)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import threading
 import time
 
 import pytest
@@ -19,7 +20,7 @@ from rishw.daemon.queue import Item, SessionQueue
 from rishw.daemon.worker import Worker
 from rishw.drivers.turntable.cia402 import Cia402Turntable
 from rishw.errors import ConfigError
-from rishw.interrupts import ESTOP, Interrupted, estop_asked, signals_raise, stopping
+from rishw.interrupts import ESTOP, Interrupted, estop_asked, held, signals_raise, stopping
 from rishw.session import SessionSpec
 from rishw.session.host_timing import step_cpus
 from rishw.session.instruments import make_ris
@@ -70,6 +71,37 @@ def test_a_signal_while_stopping_does_not_raise_and_an_emergency_stop_is_remembe
         with pytest.raises(Interrupted):  # not stopping: the first signal raises, as before
             os.kill(os.getpid(), signal.SIGINT)  # the handler runs at the next bytecode, here
             pytest.fail("not raised")
+
+
+def test_a_signal_during_a_held_read_raises_as_the_read_ends_and_only_in_the_main_thread():
+    """What a port read has taken is kept before the signal raises (a Ctrl-C between a read and
+    its decoding lost a switch's LATCHED report)."""
+    kept = []
+    with signals_raise(signals=(signal.SIGINT,)):
+        with pytest.raises(Interrupted):
+            with held():
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.01)  # the handler runs here, and does not raise
+                kept.append("decoded")
+        assert kept == ["decoded"]
+    other_thread_held = threading.Event()
+    release = threading.Event()
+
+    def read_in_a_thread():
+        with held():
+            other_thread_held.set()
+            release.wait(5)
+
+    reader = threading.Thread(target=read_in_a_thread)
+    with signals_raise(signals=(signal.SIGINT,)):
+        reader.start()
+        assert other_thread_held.wait(5)
+        with pytest.raises(Interrupted):  # a thread's held read holds nothing of the main thread's
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1)
+            pytest.fail("not raised")
+        release.set()
+        reader.join(5)
 
 
 def test_a_signal_as_the_instruments_close_does_not_turn_a_run_into_an_abort(monkeypatch, capsys):

@@ -21,6 +21,7 @@ import serial
 import structlog
 
 import firmware_protocol as fp
+from rishw import interrupts
 from rishw.drivers.bridge import send_at_once
 from rishw.errors import RishwError
 
@@ -117,11 +118,11 @@ class RisLink:
         within reconnect_s: a run cannot wait seconds on its link while the table turns (an
         unplug mid-run turned the table 5 s on: the clock keeper reopened the port under the
         lock the run's next booking waited for)."""
-        self.fail_fast = True
+        was, self.fail_fast = self.fail_fast, True
         try:
             yield self
         finally:
-            self.fail_fast = False
+            self.fail_fast = was
 
     def _lost(self, why: Exception) -> RisConnectionError:
         self.close()
@@ -140,6 +141,8 @@ class RisLink:
                 self.log.info("ris port back")
                 return
             except RisConnectionError as exc:
+                if self.fail_fast:  # a run began meanwhile
+                    raise self._lost(why) from None
                 if time.monotonic() >= deadline:
                     raise RisConnectionError(f"RIS controller at {self.url} vanished and did not come back within "
                                              f"{self.reconnect_s:g} s ({why}); check the USB cable or the bridge, "
@@ -232,9 +235,15 @@ class RisLink:
         self._inbox = [m for m in self._inbox if m.seq not in wanted]
         return found
 
+    def unread(self, replies) -> None:
+        """Replies from poll_replies not handled after all (the caller was cut short): kept for
+        the next."""
+        self._inbox[:0] = list(replies)
+
     def _poll(self, wait_s: float) -> None:
         """_receive outside a request: a lost port is an error now, not a reconnection that keeps
-        the caller (a run's step loop) waiting reconnect_s; the next request reopens it."""
+        the caller (a run's step loop) waiting reconnect_s; the next request reopens it (but
+        within failing_fast)."""
         try:
             self._receive(wait_s)
         except (serial.SerialException, OSError) as exc:
@@ -256,16 +265,24 @@ class RisLink:
         timeout = min(wait_s, POLL_S)
         if self.port.timeout != timeout:
             self.port.timeout = timeout
-        data = self.port.read(max(1, self.port.in_waiting))
-        while data and self.port.in_waiting:  # socket:// says 1 for "some", a serial port the count
-            data += self.port.read(self.port.in_waiting)
-        self.rx_ns = time.monotonic_ns()
-        for msg in self._decoder.feed(data):
-            if isinstance(msg, fp.Latched):
-                self.on_latched(msg)
-                self.events.append(msg)
-            else:
-                self._inbox.append(msg)
+        with interrupts.held():  # bytes read are decoded and kept before a signal raises
+            data = self.port.read(max(1, self.port.in_waiting))
+            while data and self.port.in_waiting:  # socket:// says 1 for "some", a serial port the count
+                data += self.port.read(self.port.in_waiting)
+            self.rx_ns = time.monotonic_ns()
+            for msg in self._decoder.feed(data):
+                if isinstance(msg, fp.Latched):
+                    self.on_latched(msg)
+                    self.events.append(msg)
+                else:
+                    self._inbox.append(msg)
+
+    def read_events(self) -> deque[fp.Latched]:
+        """Read what has arrived; the LATCHED reports not yet taken, oldest first, in place: the
+        caller pops each once it is recorded, so a signal mid-way loses none (poll_events'
+        list, taken at once, lost a latch to a Ctrl-C)."""
+        self._poll(0.0)
+        return self.events
 
     def poll_events(self, wait_s: float = 0.0) -> list[fp.Latched]:
         """Read what has arrived (waiting up to wait_s for something) and return the LATCHED events."""

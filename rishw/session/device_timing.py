@@ -198,15 +198,21 @@ class DeviceTimedSteps(TimedSteps):
 
     def collect_locked(self) -> None:
         """The LATCHED reports read so far, each to its steps (the port lock held: also after the
-        run's final cancel, whose ACK comes after every latch before it)."""
-        for event in self.ris.poll_events(0.0):
-            batch = self.by_seq.get(event.seq, [])
-            for step in batch:
-                if step.latched_us is None and step.seq == event.seq:
-                    step.latched_us = event.t_us
-                    step.latched_ns = self.ris.clock.host_ns(event.t_us)
-                    step.crc_ok = event.crc == batch[-1].crc  # the table after the booking's last step
-                    if not step.crc_ok:
-                        log.error("step latched, but the surface does not hold the plan's table after it",
-                                  step=step.index, crc=f"0x{event.crc:04x}", wanted=f"0x{batch[-1].crc:04x}")
-                    self.run.on_latched(step)
+        run's final cancel, whose ACK comes after every latch before it). Each is taken once
+        recorded: a signal mid-way leaves it for the end's collection (recording is idempotent)."""
+        events = self.ris.read_events()
+        while events:
+            self._latched(events[0])
+            events.popleft()
+
+    def _latched(self, event) -> None:
+        batch = self.by_seq.get(event.seq, [])
+        for step in batch:
+            if step.latched_us is None and step.seq == event.seq:
+                step.latched_us = event.t_us
+                step.latched_ns = self.ris.clock.host_ns(event.t_us)
+                step.crc_ok = event.crc == batch[-1].crc  # the table after the booking's last step
+                if not step.crc_ok:
+                    log.error("step latched, but the surface does not hold the plan's table after it",
+                              step=step.index, crc=f"0x{event.crc:04x}", wanted=f"0x{batch[-1].crc:04x}")
+                self.run.on_latched(step)

@@ -54,7 +54,8 @@ class HostTimedSteps(TimedSteps):
         self.sent_ns: dict[int, int] = {}  # k -> the deadline last handed over
         self.write_at_ns: dict[int, int] = {}  # k -> the write instant last handed over (the deadline less the lead)
         self.ended_ns: int | None = None  # when the step processes were ended
-        self.written: dict[int, object] = {}  # seq -> step, written and not yet acknowledged
+        self.handed: dict[int, object] = {}  # seq -> step, handed over and not yet acknowledged
+        self.written: dict[int, object] = {}  # seq -> step, reported written and not yet acknowledged
         self._procs: list[subprocess.Popen] = []
         self._commands: list[int] = []  # each step process's command pipe
         self._replies = None
@@ -211,6 +212,7 @@ class HostTimedSteps(TimedSteps):
                         "frame": self.prepared[step.index].frame.hex()})
             self.sent_ns[step.index] = step.scheduled_ns = step.planned_ns
             self.write_at_ns[step.index] = step.planned_ns - lead
+            self.handed[step.seq] = step
 
     def _collect(self, ended: bool = False) -> None:
         """What the step processes wrote, and the controller's ACKs of it (`ended`: they were
@@ -227,16 +229,25 @@ class HostTimedSteps(TimedSteps):
             *lines, self._buffer = self._buffer.split(b"\n")
             for raw in lines:
                 self._reported(json.loads(raw))
-        handed = {s.seq: s for s in self.steps[self.first:] if s.index in self.sent_ns and s.latched_us is None}
-        for seq, reply in self.ris.poll_replies(handed).items():
-            step = handed[seq]
-            self.written.pop(seq, None)
-            if not hasattr(reply, "t_us"):
-                raise RisError(f"step {step.index}: the controller refused its frame ({reply})")
-            step.latched_us = reply.t_us
-            step.latched_ns = self.ris.clock.host_ns(reply.t_us)
-            self.ris.table = self.run.plan.steps[step.plan_index].table  # acknowledged: the surface shows it
-            self.run.on_latched(step)
+        replies = self.ris.poll_replies(self.handed)
+        try:
+            while replies:
+                seq, reply = next(iter(replies.items()))
+                self._acknowledged(self.handed[seq], reply)
+                del self.handed[seq], replies[seq]
+        finally:
+            self.ris.unread(replies.values())  # a signal or a refusal mid-way: the rest is read again at the end
+
+    def _acknowledged(self, step, reply) -> None:
+        if step.latched_us is not None:  # recorded, and cut short before it was forgotten
+            return
+        self.written.pop(step.seq, None)
+        if not hasattr(reply, "t_us"):
+            raise RisError(f"step {step.index}: the controller refused its frame ({reply})")
+        step.latched_us = reply.t_us
+        step.latched_ns = self.ris.clock.host_ns(reply.t_us)
+        self.ris.table = self.run.plan.steps[step.plan_index].table  # acknowledged: the surface shows it
+        self.run.on_latched(step)
 
     def _reported(self, msg: dict) -> None:
         """A step process's report of a write (or of why it stopped)."""
@@ -257,6 +268,5 @@ class HostTimedSteps(TimedSteps):
     def _maybe_written(self) -> bool:
         """Whether a step was due before the step processes ended and neither reported nor
         acknowledged: it may have been written (its ACK is waited for, up to LAST_ACKS_S)."""
-        return self.ended_ns is not None and any(
-            self.write_at_ns[s.index] <= self.ended_ns and s.write_ns is None and s.latched_us is None
-            for s in self.steps[self.first:] if s.index in self.write_at_ns)
+        return self.ended_ns is not None and any(self.write_at_ns[s.index] <= self.ended_ns and s.write_ns is None
+                                                 for s in self.handed.values())
