@@ -13,6 +13,7 @@ import pytest
 import firmware_protocol as fp
 from emulator_process import emulator
 from rishw import plans
+from rishw.drivers.clock_keeper import ClockKeeper
 from rishw.drivers.ris import RisConnectionError, RisController, RisNakError, RisStateError
 from rishw.emulators.backdoor import BackdoorClient
 from rishw.model import Surface
@@ -109,21 +110,28 @@ def test_port_that_stays_away_is_a_clear_error(chamber):
 
 
 def test_a_port_lost_while_failing_fast_is_an_error_at_once_for_every_caller(chamber):
-    """A run fails fast: the clock keeper's TIME exchange, a request and a poll each raise at
-    once instead of reopening the port for reconnect_s; afterwards the port is reopened again."""
+    """A run fails fast: the clock keeper's TIME exchanges (its thread, under the port lock) and
+    the run's requests and polls each raise at once, where the keeper reopened the port for
+    reconnect_s holding the lock the run waited for; afterwards the port is reopened again."""
     endpoints, backdoor = chamber
-    with RisController(endpoints["ris_tcp"], reconnect_s=5.0) as ris:
+    with RisController(endpoints["ris_tcp"], reconnect_s=5.0) as ris, ClockKeeper(ris) as keeper:
+        keeper.wait_ready(0.2, 10.0)
         ris.write_table(TABLES[0])
         with ris.failing_fast():
+            unplugged = time.monotonic()
             backdoor.call("unplug")
-            for call in (lambda: ris.exchange_time(1), lambda: ris.write_table(TABLES[1]),
-                         lambda: ris.poll_events(0.1)):
+            while keeper.error is None and time.monotonic() - unplugged < 1.0:  # bounded: it tries at 20 Hz
+                time.sleep(0.01)
+            assert keeper.error is not None and "lost" in keeper.error, keeper.error
+            for call in (lambda: ris.write_table(TABLES[1]), lambda: ris.poll_events(0.1)):
                 started = time.monotonic()
                 with pytest.raises(RisConnectionError, match=f"{endpoints['ris_tcp']}.*lost.*check"):
-                    call()
+                    with keeper.port_lock:
+                        call()
                 assert time.monotonic() - started < 1.0
         backdoor.call("plug")
-        ris.write_table(TABLES[1])
+        with keeper.port_lock:
+            ris.write_table(TABLES[1])  # reopened within reconnect_s, as outside a run
         host_knows_the_truth(ris, backdoor)
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import platform
 import threading
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, replace
 from importlib.metadata import version
 from pathlib import Path
@@ -26,7 +27,7 @@ import structlog
 import firmware_protocol as fp
 from rishw import interrupts, logs
 from rishw.drivers.powermeter import PowerMeterError
-from rishw.drivers.turntable.base import TurntableError, TurntableFault
+from rishw.drivers.turntable.base import STOPPED, UNCONFIRMED, TurntableError, TurntableFault
 from rishw.errors import ConfigError, RishwError
 from rishw.interrupts import Interrupted
 from rishw.session import analysis
@@ -46,7 +47,6 @@ STALL_S = 1.0  # below half the run's speed this long after the start: the table
 OFF_SPEED_S = 0.5  # past from_deg, off the run's speed by more than the angle fit takes this long: a fault
 RUNUP_S = 2.0  # ... or, if it never was at speed yet (a slow run-up), this long
 OVERRUN_S = 0.5  # steps still to switch this long past to_deg + postroll_deg: the run went wrong
-UNCONFIRMED = "turntable stop NOT confirmed: check it"
 END_STEPS_S = 10.0  # the step processes killed, CANCEL_SCHEDULE through the RIS link's retries
 BURST_S = 0.05  # a FETC? about this often: the live display, the run files as they come
 MAX_BURST = 100  # readings per FETC? (50 ms at the default 0.5 ms aperture)
@@ -79,7 +79,7 @@ class Run:
 
     # ------------------------------------------------------------------ the whole run
     def execute(self) -> RunResult:
-        with self.inst.ris.failing_fast():  # a lost RIS port ends the run at once, never reopened as the table turns
+        with ExitStack() as self._while_moving:  # what holds from the first move to the run's end (_prepare)
             return self._execute()
 
     def _execute(self) -> RunResult:
@@ -165,6 +165,8 @@ class Run:
             delay = float(self.chamber.get("ris", {}).get("processing_delay_s", 0.0))
             self._host_steps = HostTimedSteps(self, self._fit, delay, self._step_cpus)
             self._host_steps.start()
+        # from here to the run's end a lost RIS port is a fault at once, never reopened as the table turns
+        self._while_moving.enter_context(inst.ris.failing_fast())
         self.progress(phase="to the pre-roll angle")
         self.turntable.move_to(spec.from_deg - spec.preroll_deg, self.turntable.max_speed_deg_s)
         self.turntable.wait_until_stopped(MOVE_TIMEOUT_S)
@@ -292,7 +294,7 @@ class Run:
                 stopped = self._emergency_stop() if quick else self.turntable.stop_safely()
                 if not quick and interrupts.estop_asked():  # it came while the run was already ending
                     quick, stopped = True, self._emergency_stop()
-                (log.info if stopped else log.error)("turntable stopped" if stopped else UNCONFIRMED, why=ended,
+                (log.info if stopped else log.error)(STOPPED if stopped else UNCONFIRMED, why=ended,
                                                      quick_stop=quick)
             self.turntable.remove_listener(listener)
             ender.join(END_STEPS_S)
