@@ -54,8 +54,8 @@ class StepProcesses:
             assert select.select([self.replies], [], [], 10.0)[0], "a step process did not start"
             assert json.loads(self.replies.readline())["ready"]
 
-    def send_steps(self, period_ns: int = PERIOD_NS) -> None:
-        t0 = time.monotonic_ns() + 100_000_000
+    def send_steps(self, period_ns: int = PERIOD_NS, ahead_ns: int = 100_000_000) -> None:
+        t0 = time.monotonic_ns() + ahead_ns
         lines = b"".join(json.dumps({"k": k, "deadline_ns": t0 + k * period_ns, "frame": frame(k).hex()}).encode()
                          + b"\n" for k in range(STEPS)) + b'{"end": true}\n'
         for fd in self.commands:
@@ -128,6 +128,33 @@ def test_a_twin_stopped_mid_run_and_resumed_writes_nothing_twice():
     written, replies = procs.finish()
     assert written == b"".join(frame(k) for k in range(STEPS))
     assert sorted(r["k"] for r in replies) == list(range(STEPS))
+
+
+def test_a_write_late_because_the_process_was_not_run_says_so_and_a_late_hand_over_does_not():
+    """woke_late_ns (with cpu_lost_ns) accounts for a process stopped 50 ms mid-run, the steps
+    overdue after it too; steps handed over after their instants are late by the hand-over, not
+    by a late wake-up."""
+    procs = StepProcesses(cpus(1))
+    procs.send_steps(ahead_ns=-100_000_000)  # the first 33 steps already 100 ms or less overdue
+    written, replies = procs.finish()
+    assert written == b"".join(frame(k) for k in range(STEPS))
+    late_handover = [r for r in replies if r["received_ns"] > r["write_ns"] - r["late_ns"]]
+    assert len(late_handover) >= 30
+    for r in late_handover:
+        assert r["late_ns"] - r["woke_late_ns"] >= r["received_ns"] - (r["write_ns"] - r["late_ns"]), r
+
+    procs = StepProcesses(cpus(1))
+    procs.send_steps()
+    time.sleep(0.1 + STEPS * PERIOD_NS / 2e9)  # halfway
+    procs.procs[0].send_signal(signal.SIGSTOP)
+    time.sleep(0.05)
+    procs.procs[0].send_signal(signal.SIGCONT)
+    written, replies = procs.finish()
+    assert written == b"".join(frame(k) for k in range(STEPS))
+    assert max(r["late_ns"] for r in replies) >= 30_000_000, "the stop made steps late"
+    unexplained = [(r["k"], r["late_ns"], r["woke_late_ns"], r["cpu_lost_ns"]) for r in replies
+                   if r["late_ns"] - (r["woke_late_ns"] + r["cpu_lost_ns"]) > 1_000_000]
+    assert not unexplained, unexplained
 
 
 def test_a_port_that_drains_nothing_ends_the_write_in_bounded_time(monkeypatch):

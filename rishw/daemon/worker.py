@@ -32,7 +32,7 @@ from rishw.daemon.queue import Item, SessionQueue
 from rishw.errors import RishwError
 from rishw.interrupts import ESTOP
 from rishw.session.instruments import sections_of
-from rishw.session.run import UNCONFIRMED
+from rishw.drivers.turntable.base import STOPPED, UNCONFIRMED
 
 log = structlog.get_logger("rishw.daemon")
 
@@ -226,7 +226,7 @@ class Worker:
             with self._proc_lock:
                 self.proc, self._pending = None, None
         run_dir = run_dir or _new_run(self.runs_root, before)
-        if run_dir is not None and self._table_stopped_by.get("event") != "turntable stopped":  # began, never confirmed
+        if run_dir is not None and self._table_stopped_by.get("event") != STOPPED:  # began, never confirmed
             self.secured_how = self._secure()
         self._secured.set()
         summary = _summary(run_dir)
@@ -291,7 +291,7 @@ class Worker:
                     self.hub.publish("angle", angle_deg=last_angle)
                 elif stream == "events":
                     for r in new:
-                        if r.get("event") in ("turntable stopped", UNCONFIRMED) and "why" in r:  # the run's own stop
+                        if r.get("event") in (STOPPED, UNCONFIRMED) and "why" in r:  # the run's own stop
                             self._table_stopped_by = r
                             self._table_stopped.set()
                         if r.get("level") in ("warning", "error", "critical") or r.get("event") in (

@@ -18,14 +18,15 @@ the write, lands on the deadline). Its writer answers `{"k", "write_ns", "late_n
 "received_ns", "woke_late_ns", "cpu_lost_ns", "stolen_ns", "cpu", "took_over"}` for each step,
 in one write to the shared reply pipe (a line is under PIPE_BUF: the two never interleave). A
 late write says why: `received_ns` is when its last command arrived (the session handed it over
-late); `woke_late_ns` how much later than it asked for (or than it had the step) its writer woke,
-which under SCHED_FIFO only the host makes (and the twin did not write it first: neither ran,
-the whole VM paused, as traced here; docs/session.md); `cpu_lost_ns` the time between the
-wake-up and the write that this process, spinning, did not run (its CPU time against the wall:
-the CPU was taken, in a VM by the hypervisor, whose steal the kernel keeps out of a task's CPU
-time); `stolen_ns` the hypervisor's steal on this process's CPU from its last sleep to the write
-(/proc/stat, in whole ticks of 10 ms: a late wake-up no process can prevent). A step already
-late is still written, at once, and its lateness reported.
+late); `woke_late_ns` how long after its wake-up for the step was due (or it had the step, if
+later) its writer got to it, which under SCHED_FIFO only the host makes, the commands read
+meanwhile taking microseconds (a pause, and the steps overdue after it; the twin did not write
+them first: neither ran, the whole VM paused, as traced here; docs/session.md); `cpu_lost_ns`
+the time between the wake-up and the write that this process, spinning, did not run (its CPU
+time against the wall: the CPU was taken, in a VM by the hypervisor, whose steal the kernel
+keeps out of a task's CPU time); `stolen_ns` the hypervisor's steal on this process's CPU from
+its last sleep to the write (/proc/stat, in whole ticks of 10 ms: a late wake-up no process can
+prevent). A step already late is still written, at once, and its lateness reported.
 Deadlines are absolute CLOCK_MONOTONIC instants from the session's one origin: nothing
 accumulates.
 

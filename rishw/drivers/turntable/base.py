@@ -19,6 +19,8 @@ import structlog
 from rishw.errors import RishwError
 
 log = structlog.get_logger("rishw.drivers.turntable")
+STOPPED = "turntable stopped"  # what a run, a command and the daemon say of the table after a stop
+UNCONFIRMED = "turntable NOT confirmed stopped: check it"
 
 
 class TurntableError(RishwError):
@@ -187,7 +189,7 @@ class Turntable(ABC):
     @property
     def how_it_stands(self) -> str:
         """What a command or run ended by a signal says of the table, after the block's stop."""
-        return "turntable stopped" if self.stopped_on_exit else "turntable NOT confirmed stopped: check it"
+        return STOPPED if self.stopped_on_exit else UNCONFIRMED
 
     def stop_safely(self) -> bool:
         """stop(), or quick_stop() if that fails; never raises. True if the stop was confirmed."""
