@@ -75,17 +75,27 @@ def test_a_signal_while_stopping_does_not_raise_and_an_emergency_stop_is_remembe
 
 def test_a_signal_during_a_held_read_raises_as_the_read_ends_and_only_in_the_main_thread():
     """What a port read has taken is kept before the signal raises (a Ctrl-C between a read and
-    its decoding lost a switch's LATCHED report)."""
+    its decoding lost a switch's LATCHED report); while stopping it does not raise at all."""
     kept = []
     with signals_raise(signals=(signal.SIGINT,)):
         with pytest.raises(Interrupted):
             with held():
-                os.kill(os.getpid(), signal.SIGINT)
-                time.sleep(0.01)  # the handler runs here, and does not raise
+                with held():  # nested: raised as the outer one ends
+                    os.kill(os.getpid(), signal.SIGINT)
+                    time.sleep(0.01)  # the handler runs here, and does not raise
                 kept.append("decoded")
         assert kept == ["decoded"]
-    other_thread_held = threading.Event()
-    release = threading.Event()
+    with signals_raise(signals=(signal.SIGINT,)):
+        with pytest.raises(Interrupted) as raised:  # a read that fails as well: the signal still ends it
+            with held():
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.01)
+                raise OSError("port lost")
+        assert isinstance(raised.value.__context__, OSError)
+        with stopping(), held():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)  # said, not raised, also as the read ends
+    other_thread_held, release = threading.Event(), threading.Event()
 
     def read_in_a_thread():
         with held():
@@ -93,13 +103,15 @@ def test_a_signal_during_a_held_read_raises_as_the_read_ends_and_only_in_the_mai
             release.wait(5)
 
     reader = threading.Thread(target=read_in_a_thread)
-    with signals_raise(signals=(signal.SIGINT,)):
-        reader.start()
-        assert other_thread_held.wait(5)
-        with pytest.raises(Interrupted):  # a thread's held read holds nothing of the main thread's
-            os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(1)
-            pytest.fail("not raised")
+    try:
+        with signals_raise(signals=(signal.SIGINT,)):
+            reader.start()
+            assert other_thread_held.wait(5)
+            with pytest.raises(Interrupted):  # a thread's held read holds nothing of the main thread's
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(1)
+                pytest.fail("not raised")
+    finally:
         release.set()
         reader.join(5)
 

@@ -120,9 +120,10 @@ def test_a_port_lost_while_failing_fast_is_an_error_at_once_for_every_caller(cha
         with ris.failing_fast():
             unplugged = time.monotonic()
             backdoor.call("unplug")
-            while keeper.error is None and time.monotonic() - unplugged < 1.0:  # bounded: it tries at 20 Hz
+            # it tries at 20 Hz (a TIME in flight as the link went may first time out); reconnect_s is 5
+            while "lost" not in (keeper.error or "") and time.monotonic() - unplugged < 3.0:
                 time.sleep(0.01)
-            assert keeper.error is not None and "lost" in keeper.error, keeper.error
+            assert "lost" in (keeper.error or ""), keeper.error
             for call in (lambda: ris.write_table(TABLES[1]), lambda: ris.poll_events(0.1)):
                 started = time.monotonic()
                 with pytest.raises(RisConnectionError, match=f"{endpoints['ris_tcp']}.*lost.*check"):

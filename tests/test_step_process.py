@@ -144,8 +144,8 @@ def test_a_write_late_because_the_process_was_not_run_says_so_and_a_late_hand_ov
         assert r["late_ns"] - r["woke_late_ns"] >= r["received_ns"] - (r["write_ns"] - r["late_ns"]), r
 
     procs = StepProcesses(cpus(1))
-    procs.send_steps()
-    time.sleep(0.1 + STEPS * PERIOD_NS / 2e9)  # halfway
+    procs.send_steps(period_ns=10_000_000)  # 0.4 s: a busy test host still stops it mid-run
+    time.sleep(0.1 + STEPS * 0.01 / 2)  # halfway
     procs.procs[0].send_signal(signal.SIGSTOP)
     time.sleep(0.05)
     procs.procs[0].send_signal(signal.SIGCONT)

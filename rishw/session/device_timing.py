@@ -21,6 +21,7 @@ import time
 import structlog
 
 import firmware_protocol as fp
+from rishw import interrupts
 from rishw.drivers.ris import RisError, RisNakError
 from rishw.session.angle_fit import AngleFit
 
@@ -198,12 +199,12 @@ class DeviceTimedSteps(TimedSteps):
 
     def collect_locked(self) -> None:
         """The LATCHED reports read so far, each to its steps (the port lock held: also after the
-        run's final cancel, whose ACK comes after every latch before it). Each is taken once
-        recorded: a signal mid-way leaves it for the end's collection (recording is idempotent)."""
-        events = self.ris.read_events()
-        while events:
-            self._latched(events[0])
-            events.popleft()
+        run's final cancel, whose ACK comes after every latch before it), all taken and recorded
+        together: a signal is raised after (interrupts.held; a Ctrl-C between the two lost one)."""
+        with interrupts.held():
+            events = self.ris.read_events()
+            while events:
+                self._latched(events.popleft())
 
     def _latched(self, event) -> None:
         batch = self.by_seq.get(event.seq, [])

@@ -20,6 +20,7 @@ import time
 
 import structlog
 
+from rishw import interrupts
 from rishw.drivers.ris import RisError
 from rishw.errors import ConfigError
 from rishw.session.device_timing import LOOP_S, MIN_LEAD_S, RESCHEDULE_US, TimedSteps
@@ -218,29 +219,27 @@ class HostTimedSteps(TimedSteps):
         """What the step processes wrote, and the controller's ACKs of it (`ended`: they were
         ended, so the end of their pipe is expected). The ACK is the switch: one may be read
         before its write's report (a step process not run between the two), or without one (a
-        step process ended between them)."""
-        while select.select([self._replies], [], [], 0)[0]:
-            chunk = self._replies.read(65536)
-            if not chunk:
-                if ended:
-                    break
-                raise RisError("the step processes ended before the steps were written")
-            self._buffer += chunk
-            *lines, self._buffer = self._buffer.split(b"\n")
-            for raw in lines:
-                self._reported(json.loads(raw))
-        replies = self.ris.poll_replies(self.handed)
-        try:
-            while replies:
-                seq, reply = next(iter(replies.items()))
-                self._acknowledged(self.handed[seq], reply)
-                del self.handed[seq], replies[seq]
-        finally:
-            self.ris.unread(replies.values())  # a signal or a refusal mid-way: the rest is read again at the end
+        step process ended between them). All taken and recorded together: a signal is raised
+        after (interrupts.held)."""
+        with interrupts.held():
+            while select.select([self._replies], [], [], 0)[0]:
+                chunk = self._replies.read(65536)
+                if not chunk:
+                    if ended:
+                        break
+                    raise RisError("the step processes ended before the steps were written")
+                self._buffer += chunk
+                *lines, self._buffer = self._buffer.split(b"\n")
+                for raw in lines:
+                    self._reported(json.loads(raw))
+            replies = self.ris.poll_replies(self.handed)
+            try:
+                for seq in list(replies):
+                    self._acknowledged(self.handed.pop(seq), replies.pop(seq))
+            finally:
+                self.ris.unread(replies.values())  # a refusal mid-way: the rest is read again at the end
 
     def _acknowledged(self, step, reply) -> None:
-        if step.latched_us is not None:  # recorded, and cut short before it was forgotten
-            return
         self.written.pop(step.seq, None)
         if not hasattr(reply, "t_us"):
             raise RisError(f"step {step.index}: the controller refused its frame ({reply})")

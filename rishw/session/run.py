@@ -161,12 +161,13 @@ class Run:
         with inst.keeper.port_lock:
             inst.ris.write_table(self.plan.start_table)
         log.info("start table written and verified", crc=f"0x{inst.ris.crc_of(self.plan.start_table):04x}")
+        # from here to the run's end a lost RIS port is a fault at once, never reopened as the table
+        # turns (nor under the step processes, which hold the port's descriptor)
+        self._while_moving.enter_context(inst.ris.failing_fast())
         if spec.timing == "host":  # its step process starts while the table moves to the pre-roll angle
             delay = float(self.chamber.get("ris", {}).get("processing_delay_s", 0.0))
             self._host_steps = HostTimedSteps(self, self._fit, delay, self._step_cpus)
             self._host_steps.start()
-        # from here to the run's end a lost RIS port is a fault at once, never reopened as the table turns
-        self._while_moving.enter_context(inst.ris.failing_fast())
         self.progress(phase="to the pre-roll angle")
         self.turntable.move_to(spec.from_deg - spec.preroll_deg, self.turntable.max_speed_deg_s)
         self.turntable.wait_until_stopped(MOVE_TIMEOUT_S)
