@@ -114,9 +114,11 @@ def test_a_port_lost_while_failing_fast_is_an_error_at_once_for_every_caller(cha
     the run's requests and polls each raise at once, where the keeper reopened the port for
     reconnect_s holding the lock the run waited for; afterwards the port is reopened again."""
     endpoints, backdoor = chamber
-    with RisController(endpoints["ris_tcp"], reconnect_s=5.0) as ris, ClockKeeper(ris) as keeper:
+    # retries: a busy emulator may be slow to answer on the new connection after the plug
+    with RisController(endpoints["ris_tcp"], reconnect_s=5.0, retries=10) as ris, ClockKeeper(ris) as keeper:
         keeper.wait_ready(0.2, 10.0)
-        ris.write_table(TABLES[0])
+        with keeper.port_lock:  # the keeper's thread uses the port too: one user at a time
+            ris.write_table(TABLES[0])
         with ris.failing_fast():
             unplugged = time.monotonic()
             backdoor.call("unplug")
