@@ -279,8 +279,8 @@ class RisLink:
 
     def read_events(self) -> deque[fp.Latched]:
         """Read what has arrived; the LATCHED reports not yet taken, oldest first, in place: the
-        caller pops each once it is recorded, so a signal mid-way loses none (poll_events'
-        list, taken at once, lost a latch to a Ctrl-C)."""
+        caller pops and records each inside interrupts.held(), so a signal loses none
+        (poll_events' list, taken at once, lost a latch to a Ctrl-C)."""
         self._poll(0.0)
         return self.events
 

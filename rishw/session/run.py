@@ -79,7 +79,7 @@ class Run:
 
     # ------------------------------------------------------------------ the whole run
     def execute(self) -> RunResult:
-        with ExitStack() as self._while_moving:  # what holds from the first move to the run's end (_prepare)
+        with ExitStack() as self._while_moving:  # what holds from the start table's check to the run's end (_prepare)
             return self._execute()
 
     def _execute(self) -> RunResult:
