@@ -222,6 +222,35 @@ def test_a_frozen_host_stops_the_drive_after_its_host_timeout(chamber):
         host.wait()
 
 
+@pytest.mark.parametrize("silence_s, confirmed", [(1.5, True), (8.0, False)], ids=["deaf-a-while", "deaf-for-good"])
+def test_a_stop_the_host_cannot_hear_answered_is_confirmed_only_by_what_the_drive_says_after(chamber, silence_s,
+                                                                                             confirmed):
+    """The host hears nothing of the bus (to the driver, as a receive thread stalled on a busy
+    machine): its stop is never answered, the link is lost, our heartbeat goes silent and the
+    drive's consumer stops the drive. Heard again within STILL_CHECK_S, the table is seen standing
+    still: the stop is confirmed, the loss still reported. Never heard: not confirmed, in bounded time."""
+    endpoints, backdoor = chamber
+    with can_turntable(endpoints) as tt:
+        tt.run(10.0)
+        tt.wait_for(lambda s: s.angle_deg > 1.0, timeout=5)
+        backdoor.call("can_faults", silence_s=silence_s)
+        began = time.monotonic()
+        assert tt.stop_safely() is confirmed
+        took = time.monotonic() - began
+        assert tt.lost, "the loss is reported, never cleared behind the user's back"
+        assert took < 7.0, f"the stop took {took:.1f} s"
+        assert _stopped_within(backdoor, 2.0) and backdoor.call("drive")["error_code"] == 0x8130
+
+
+def _stopped_within(backdoor, seconds: float) -> bool:
+    deadline = time.monotonic() + seconds
+    while backdoor.call("turntable")["moving"]:
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
 def test_lost_can_frames_recover_or_fail_clearly(chamber):
     endpoints, backdoor = chamber
     with can_turntable(endpoints) as tt:

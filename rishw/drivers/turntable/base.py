@@ -21,6 +21,7 @@ from rishw.errors import RishwError
 log = structlog.get_logger("rishw.drivers.turntable")
 STOPPED = "turntable stopped"  # what a run, a command and the daemon say of the table after a stop
 UNCONFIRMED = "turntable NOT confirmed stopped: check it"
+STILL_CHECK_S = 3.0  # after a failed stop: how long fresh readings may take to show the table standing still
 
 
 class TurntableError(RishwError):
@@ -192,19 +193,35 @@ class Turntable(ABC):
         return STOPPED if self.stopped_on_exit else UNCONFIRMED
 
     def stop_safely(self) -> bool:
-        """stop(), or quick_stop() if that fails; never raises. True if the stop was confirmed."""
+        """stop(), or quick_stop() if that fails; never raises. True if the table is known to stand
+        still: stop() confirmed it, or, after a stop that failed, the table was seen standing still
+        within STILL_CHECK_S (a drive that lost our heartbeat stops itself, and a link that comes
+        back shows it: a host deaf for a second on a busy machine is not a table turning on)."""
         try:
             self.stop()
             return True
         except Exception as err:  # noqa: BLE001 - a failed stop must not hide why we are stopping
             try:  # first, then the log line (a console nobody reads can block it)
                 self.quick_stop()
+                quick_error = None
             except Exception as err2:  # noqa: BLE001
+                quick_error = err2
+            if self.seen_standing_still(STILL_CHECK_S):
+                self.log.warning("turntable stop not confirmed by the drive, but the table is seen standing still",
+                                 drive=self.name, stop_error=str(err),
+                                 quick_stop="sent" if quick_error is None else f"failed: {quick_error}")
+                return True
+            if quick_error is not None:
                 self.log.critical("turntable could not be stopped: stop it by hand", drive=self.name,
-                                  error=str(err2), stop_error=str(err), protection=self.protection)
-                return False
-            self.log.error("turntable stop failed; quick stop sent", drive=self.name, error=str(err))
+                                  error=str(quick_error), stop_error=str(err), protection=self.protection)
+            else:
+                self.log.error("turntable stop failed; quick stop sent", drive=self.name, error=str(err))
             return False
+
+    def seen_standing_still(self, timeout_s: float) -> bool:
+        """Whether fresh readings show the table standing still within timeout_s, whatever the
+        state of the link's supervision; False where the driver cannot see it apart from stop()."""
+        return False
 
     #: what stops the table if this host dies; docs/turntable.md says the same
     protection = "none: the controller keeps its last command if the host dies"

@@ -265,6 +265,27 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
             time.sleep(self.sync_period_s)
         self.log.info("turntable stopped", drive=self.name, angle_deg=round(self.latest().angle_deg, 4))
 
+    def seen_standing_still(self, timeout_s: float) -> bool:
+        """STANDSTILL_SAMPLES readings in a row below the standstill threshold, taken after this
+        call within timeout_s, from the stream or by SDO (a drive whose error behaviour, 0x1029,
+        is pre-operational stops its PDOs after a heartbeat loss; SDO still answers); also with
+        the link lost: the drive's consumer, missing our heartbeat, stopped it, and a link that
+        comes back says so. What it says, not a guess."""
+        if self.node is None:
+            return False
+        self._still = read_still = 0
+        deadline = time.monotonic() + timeout_s
+        while self._still < STANDSTILL_SAMPLES and read_still < STANDSTILL_SAMPLES:
+            if time.monotonic() > deadline:
+                return False
+            try:
+                still = abs(self._get(p.VELOCITY_ACTUAL)) / self.counts_per_deg < self.standstill_deg_s
+                read_still = read_still + 1 if still else 0
+            except TurntableError:
+                read_still = 0
+            time.sleep(self.sync_period_s)
+        return True
+
     def quick_stop(self) -> None:
         if self.node is None or not self.enable:
             return
