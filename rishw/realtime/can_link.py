@@ -47,7 +47,7 @@ import time
 
 import can
 
-from rishw.drivers.bridge import send_at_once
+from rishw.drivers.slcan import open_bus
 
 START_TIMEOUT_S = 15.0  # an interpreter and python-can starting on a loaded 2-core host
 WATCH_S = 0.02
@@ -84,8 +84,7 @@ class Link:
 
         self.priority = raise_thread_priority(fifo=20, why="CAN link: SYNC and host heartbeat")  # inherited
         c = self.config
-        self.bus = can.Bus(interface=c["interface"], channel=c["channel"], bitrate=c["bitrate"], **c["bus_kwargs"])
-        send_at_once(self.bus)  # SYNC and heartbeat back to back must not wait for a TCP bridge's ACK
+        self.bus = open_bus(c["interface"], c["channel"], c["bitrate"], **c["bus_kwargs"])
         self.out.put(["ready", self.priority])  # before any frame
         for target in (self._cyclic, self._receive, self._write):
             threading.Thread(target=target, daemon=True).start()

@@ -18,7 +18,7 @@ import can
 import canopen
 
 from rishw import cia402 as p
-from rishw.drivers.bridge import send_at_once
+from rishw.drivers.slcan import open_bus
 from rishw.drivers.turntable.base import TurntableError, TurntableFault
 from rishw.drivers.turntable.cia402_supervision import HOST_NODE_ID, RxErrors
 from rishw.realtime.can_link import LinkBus
@@ -42,10 +42,9 @@ class SetUp:
                     drive_timeout_ms=self.drive_timeout_ms, stale_after_s=self.stale_after_s,
                     host_timeout_ms=self.host_timeout_ms)
                 self.cyclic_priority = self._link.priority
-            self.network.connect(interface=self.interface, channel=self.channel, bitrate=self.bitrate,
-                                 **self.bus_kwargs)
-            if not self.can_link:  # (the link process sets its own)
-                send_at_once(self.network.bus)  # an slcan adapter behind a TCP bridge
+            else:  # (the link process opens its own)
+                self.network.bus = open_bus(self.interface, self.channel, self.bitrate, **self.bus_kwargs)
+            self.network.connect()  # canopen's notifier, on the bus given
         except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
             self.network = None
             raise TurntableError(f"{self.name}: cannot open the CAN adapter ({exc}); check the adapter, "
