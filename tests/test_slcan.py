@@ -68,13 +68,13 @@ def test_frames_split_anyhow_or_many_at_once_are_read_as_python_can_reads_them(a
         bus.shutdown()
 
 
-def test_a_bell_is_an_error_reply_and_a_closed_adapter_an_error_not_a_hang(adapter):
+def test_a_bell_is_an_error_reply_and_a_garbled_line_is_dropped_not_a_hang(adapter):
     channel, send = adapter
     bus = _bus(channel)
     try:
-        send(b"\a" + FRAMES[0])
+        send(b"\a" + b"t70\xff105\r" + FRAMES[0])  # a refusal, a garbled frame, a frame
         assert bus._read(1.0) == "\a"  # what slcanBus returns for the adapter's refusal
-        assert bus.recv(timeout=1.0).arbitration_id == 0x701
+        assert bus.recv(timeout=1.0).arbitration_id == 0x701, "the garbled line dropped, not blocking the rest"
         began = time.monotonic()
         assert bus.recv(timeout=0.2) is None and time.monotonic() - began < 1.0
     finally:

@@ -1,5 +1,6 @@
 """Turntables against the emulated chamber in its own process, over the real transports:
-python-can's stock slcan interface on a pty (and TCP) to the emulated CiA 402 drive, and the
+python-can's slcan interface (read in chunks, rishw.drivers.slcan; one test a stock canopen
+master) on a pty (and TCP) to the emulated CiA 402 drive, and the
 ASCII positioner on a pty."""
 
 import os
@@ -16,6 +17,7 @@ import pytest
 from emulator_process import emulator
 from rishw.drivers.turntable import TurntableError, TurntableFault, TurntableLimitError
 from rishw.drivers.turntable.ascii_positioner import AsciiPositioner
+from rishw.drivers.turntable.base import STILL_CHECK_S
 from rishw.drivers.turntable.cia402 import Cia402Turntable
 from rishw.emulators.backdoor import BackdoorClient
 from rishw.emulators.motion import MotionLimits
@@ -222,7 +224,7 @@ def test_a_frozen_host_stops_the_drive_after_its_host_timeout(chamber):
         host.wait()
 
 
-@pytest.mark.parametrize("silence_s, confirmed", [(1.5, True), (8.0, False)], ids=["deaf-a-while", "deaf-for-good"])
+@pytest.mark.parametrize("silence_s, confirmed", [(2.5, True), (10.0, False)], ids=["deaf-a-while", "deaf-for-good"])
 def test_a_stop_the_host_cannot_hear_answered_is_confirmed_only_by_what_the_drive_says_after(chamber, silence_s,
                                                                                              confirmed):
     """The host hears nothing of the bus (to the driver, as a receive thread stalled on a busy
@@ -238,7 +240,8 @@ def test_a_stop_the_host_cannot_hear_answered_is_confirmed_only_by_what_the_driv
         assert tt.stop_safely() is confirmed
         took = time.monotonic() - began
         assert tt.lost, "the loss is reported, never cleared behind the user's back"
-        assert took < 7.0, f"the stop took {took:.1f} s"
+        # stop and quick stop, each an SDO tried twice (and one behind the loss's own quick stop), then the check
+        assert took < 9 * tt.sdo_timeout_s + STILL_CHECK_S + 1.0, f"the stop took {took:.1f} s"
         assert _stopped_within(backdoor, 2.0) and backdoor.call("drive")["error_code"] == 0x8130
 
 

@@ -17,11 +17,15 @@ import select
 import time
 
 import can
+import structlog
 from can.interfaces.slcan import slcanBus
+from serial import serialposix
+from serial.urlhandler import protocol_socket
 
 from rishw.drivers.bridge import send_at_once
 
 READ_SIZE = 65536
+log = structlog.get_logger("rishw.drivers.slcan")
 
 
 def open_bus(interface: str, channel: str, bitrate: int, **kwargs) -> can.BusABC:
@@ -33,29 +37,32 @@ def open_bus(interface: str, channel: str, bitrate: int, **kwargs) -> can.BusABC
 
 
 class SlcanBus(slcanBus):
-    """slcanBus whose `_read` takes all that is waiting at once; a port without a descriptor
-    (pyserial's loop://, rfc2217://, which buffer in Python) is read as python-can reads it."""
+    """slcanBus whose `_read` takes all that is waiting at once, from a posix serial port or a
+    socket:// one; any other pyserial port (loop://, rfc2217://, spy://, which read or log in
+    Python) is read as python-can reads it. A line that is not ASCII (a garbled byte) is dropped,
+    not left to block every later read."""
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        try:
-            self._fd = self.serialPortOrig.fileno()
-        except (AttributeError, NotImplementedError, OSError, ValueError):
-            self._fd = None
+        port = self.serialPortOrig
+        self._fd = port.fileno() if type(port) in (serialposix.Serial, protocol_socket.Serial) else None
+
+    def shutdown(self) -> None:
+        self._fd = None  # a receive thread still in _read must not read a descriptor reused by then
+        super().shutdown()
 
     def _read(self, timeout: float | None) -> str | None:
         """One reply or frame with its terminator (CR, or BEL for an error), as slcanBus returns it."""
-        fd = getattr(self, "_fd", None)  # None while the base class opens the adapter
-        if fd is None:
+        if getattr(self, "_fd", None) is None:  # not yet set while the base class opens the adapter
             return super()._read(timeout)
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
-            ends = [i for i in (self._buffer.find(self._OK), self._buffer.find(self._ERROR)) if i >= 0]
-            if ends:
-                end = min(ends) + 1
-                line = self._buffer[:end].decode()
-                del self._buffer[:end]
+            line = self._take_line()
+            if line is not None:
                 return line
+            fd = self._fd
+            if fd is None or not self.serialPortOrig.is_open:
+                raise can.CanOperationError("Could not read from serial device: the bus is shut down")
             left = None if deadline is None else max(0.0, deadline - time.monotonic())
             try:
                 if not select.select([fd], [], [], left)[0]:
@@ -68,3 +75,17 @@ class SlcanBus(slcanBus):
             if not chunk:
                 raise can.CanOperationError("Could not read from serial device: the adapter closed the connection")
             self._buffer.extend(chunk)
+
+    def _take_line(self) -> str | None:
+        while True:
+            cr = self._buffer.find(self._OK)
+            bell = self._buffer.find(self._ERROR, 0, None if cr < 0 else cr)
+            end = (bell if bell >= 0 else cr) + 1
+            if end == 0:
+                return None
+            line = bytes(self._buffer[:end])
+            del self._buffer[:end]
+            try:
+                return line.decode("ascii")
+            except UnicodeDecodeError:
+                log.warning("slcan line dropped: not ASCII", line=line[:40].hex())

@@ -206,9 +206,13 @@ class Turntable(ABC):
                 quick_error = None
             except Exception as err2:  # noqa: BLE001
                 quick_error = err2
-            if self.seen_standing_still(STILL_CHECK_S):
+            try:
+                still = self.seen_standing_still(STILL_CHECK_S)
+            except Exception as err3:  # noqa: BLE001 - never raises: not seen, then
+                still, err = False, f"{err}; standstill not seen: {err3}"
+            if still:
                 self.log.warning("turntable stop not confirmed by the drive, but the table is seen standing still",
-                                 drive=self.name, stop_error=str(err),
+                                 drive=self.name, stop_error=str(err), fault=self._fault_or_none(),
                                  quick_stop="sent" if quick_error is None else f"failed: {quick_error}")
                 return True
             if quick_error is not None:
@@ -217,6 +221,12 @@ class Turntable(ABC):
             else:
                 self.log.error("turntable stop failed; quick stop sent", drive=self.name, error=str(err))
             return False
+
+    def _fault_or_none(self) -> str | None:
+        try:
+            return self.fault()
+        except Exception as exc:  # noqa: BLE001 - for a log line only
+            return f"not known ({exc})"
 
     def seen_standing_still(self, timeout_s: float) -> bool:
         """Whether fresh readings show the table standing still within timeout_s, whatever the

@@ -98,6 +98,7 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
         self._statusword = 0
         self._velocity = 0.0
         self._still = 0  # consecutive samples below the standstill threshold
+        self._statuses: deque = deque(maxlen=16)  # (CLOCK_MONOTONIC ns processed, stands still) per TPDO2
         self._syncs: deque = deque(maxlen=64)  # (index, CLOCK_MONOTONIC ns just before the SYNC was sent)
         self._sync_index = 0
         self._last_sample_sync = -1
@@ -266,25 +267,49 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
         self.log.info("turntable stopped", drive=self.name, angle_deg=round(self.latest().angle_deg, 4))
 
     def seen_standing_still(self, timeout_s: float) -> bool:
-        """STANDSTILL_SAMPLES readings in a row below the standstill threshold, taken after this
-        call within timeout_s, from the stream or by SDO (a drive whose error behaviour, 0x1029,
-        is pre-operational stops its PDOs after a heartbeat loss; SDO still answers); also with
-        the link lost: the drive's consumer, missing our heartbeat, stopped it, and a link that
-        comes back says so. What it says, not a guess."""
+        """STANDSTILL_SAMPLES statuses in a row that stand still (`_stands_still`: no velocity, and
+        no motion pending), processed after this call within timeout_s, from the stream or by SDO
+        (a drive whose error behaviour, 0x1029, is pre-operational stops its PDOs after a heartbeat
+        loss; SDO still answers); also with the link lost: the drive's consumer, missing our
+        heartbeat, stopped it, and a link that comes back says so. What it says, not a guess.
+        Bounded by timeout_s: a pair of SDO reads only while their two timeouts fit, each tried once."""
         if self.node is None:
             return False
-        self._still = read_still = 0
+        began = time.monotonic_ns()
         deadline = time.monotonic() + timeout_s
-        while self._still < STANDSTILL_SAMPLES and read_still < STANDSTILL_SAMPLES:
-            if time.monotonic() > deadline:
-                return False
-            try:
-                still = abs(self._get(p.VELOCITY_ACTUAL)) / self.counts_per_deg < self.standstill_deg_s
-                read_still = read_still + 1 if still else 0
-            except TurntableError:
-                read_still = 0
+        read: list[bool] = []
+        while True:
+            streamed = [still for at, still in list(self._statuses) if at > began]
+            if _all_still(streamed) or _all_still(read):
+                return True
+            if time.monotonic() + 2 * self.sdo_timeout_s > deadline:
+                if time.monotonic() > deadline:
+                    return False
+                time.sleep(self.sync_period_s)
+                continue
+            status = self._read_once(p.STATUSWORD)
+            velocity = self._read_once(p.VELOCITY_ACTUAL) if status is not None else None
+            read.append(velocity is not None and self._stands_still(status, velocity / self.counts_per_deg))
             time.sleep(self.sync_period_s)
-        return True
+
+    def _read_once(self, index: int) -> int | None:
+        """One SDO read, no retry (a late answer is flushed), None if there is none or another
+        transfer is under way: for a check that must stay within its time (`_sdo` retries)."""
+        if not self._sdo_lock.acquire(blocking=False):
+            return None
+        try:
+            return self._var(index, 0).raw
+        except Exception:  # noqa: BLE001 - no answer, a garbled one, a lost link: not a reading
+            self.node.sdo.responses = queue.Queue()
+            return None
+        finally:
+            self._sdo_lock.release()
+
+    def _stands_still(self, statusword: int, velocity_deg_s: float) -> bool:
+        """No velocity, and nothing pending: enabled with its target not reached is a motion that
+        has not started yet (a set-point just taken) or one slower than the threshold."""
+        return abs(velocity_deg_s) < self.standstill_deg_s and not (
+            p.state_of(statusword) == "OPERATION ENABLED" and not statusword & p.SW_TARGET_REACHED)
 
     def quick_stop(self) -> None:
         if self.node is None or not self.enable:
@@ -358,10 +383,12 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
             sample = self.samples[-1]
         else:
             sample = self.latest()
-        state = p.state_of(self._statusword)
-        moving = abs(self._velocity) >= self.standstill_deg_s or (
-            state == "OPERATION ENABLED" and not self._statusword & p.SW_TARGET_REACHED)
-        return TurntableStatus(sample.angle_deg, self._velocity, moving, self.fault(), state)
+        moving = not self._stands_still(self._statusword, self._velocity)
+        return TurntableStatus(sample.angle_deg, self._velocity, moving, self.fault(), p.state_of(self._statusword))
+
+
+def _all_still(statuses: list[bool]) -> bool:
+    return len(statuses) >= STANDSTILL_SAMPLES and all(statuses[-STANDSTILL_SAMPLES:])
 
 
 def _check_int(name: str, value, lo: int, hi: int) -> None:

@@ -11,6 +11,7 @@ consumer (a clean exit is not a dead host), and reports a fault left behind.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 
@@ -46,7 +47,10 @@ class SetUp:
                 self.network.bus = open_bus(self.interface, self.channel, self.bitrate, **self.bus_kwargs)
             self.network.connect()  # canopen's notifier, on the bus given
         except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
-            self.network = None
+            bus, self.network = self.network.bus, None
+            if bus is not None:  # opened, then the notifier failed: the adapter's port is not left open
+                with contextlib.suppress(Exception):
+                    bus.shutdown()
             raise TurntableError(f"{self.name}: cannot open the CAN adapter ({exc}); check the adapter, "
                                  f"its port and the interface name") from None
         self.network.notifier.add_listener(RxErrors(self._link_lost))
@@ -206,6 +210,9 @@ class SetUp:
         if network is None:
             return
         try:
+            if self.lost is not None and p.state_of(self._statusword) in ("FAULT", "FAULT REACTION ACTIVE"):
+                self.log.error("turntable drive left in FAULT at close, as its last statusword says; clear it "
+                               "with reset_fault()", drive=self.name, lost=self.lost)
             if self.node is not None and self.lost is None and self.enable and self._running:
                 fault = self.fault()
                 if fault:  # reported, never left behind silently
