@@ -39,8 +39,8 @@ def open_bus(interface: str, channel: str, bitrate: int, **kwargs) -> can.BusABC
 class SlcanBus(slcanBus):
     """slcanBus whose `_read` takes all that is waiting at once, from a posix serial port or a
     socket:// one; any other pyserial port (loop://, rfc2217://, spy://, which read or log in
-    Python) is read as python-can reads it. A line that is not ASCII (a garbled byte) is dropped,
-    not left to block every later read."""
+    Python) is read as python-can reads it. On the fast path a line that is not ASCII (a garbled
+    byte) is dropped, not left to block every later read (python-can's read keeps it in its buffer)."""
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)

@@ -383,8 +383,9 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
             sample = self.samples[-1]
         else:
             sample = self.latest()
-        moving = not self._stands_still(self._statusword, self._velocity)
-        return TurntableStatus(sample.angle_deg, self._velocity, moving, self.fault(), p.state_of(self._statusword))
+        statusword, velocity = self._statusword, self._velocity  # once: the receive thread updates them
+        return TurntableStatus(sample.angle_deg, velocity, not self._stands_still(statusword, velocity), self.fault(),
+                               p.state_of(statusword))
 
 
 def _all_still(statuses: list[bool]) -> bool:
