@@ -31,7 +31,7 @@ from rishw.drivers.turntable.cia402_setup import SdoRefused, SetUp
 from rishw.drivers.turntable.cia402_supervision import NMT_OPERATIONAL, Supervision
 from rishw.realtime.can_link import LinkBus
 
-STANDSTILL_SAMPLES = 3  # consecutive samples below the standstill threshold: stopped
+STANDSTILL_SAMPLES = 3  # consecutive statuses that stand still: stopped
 AT_LIMIT_DEG = 0.01  # this close to a soft limit, a jog outward is refused (a braked stop lands about there)
 # canopen logs every SDO retry and abort; the driver reports what they mean, once
 for _name in ("canopen", "canopen.sdo.client", "canopen.profiles.p402"):
@@ -97,7 +97,6 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
         self._drive_nmt: int | None = None
         self._statusword = 0
         self._velocity = 0.0
-        self._still = 0  # consecutive samples below the standstill threshold
         self._statuses: deque = deque(maxlen=16)  # (CLOCK_MONOTONIC ns processed, stands still) per TPDO2
         self._syncs: deque = deque(maxlen=64)  # (index, CLOCK_MONOTONIC ns just before the SYNC was sent)
         self._sync_index = 0
@@ -246,8 +245,8 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
             raise
 
     def stop(self, confirm_s: float = 3.0) -> None:
-        """Decelerate to a stop (halt bit), confirmed by STANDSTILL_SAMPLES fresh samples below the
-        standstill threshold (a servo jitters at standstill); the drive stays enabled."""
+        """Decelerate to a stop (halt bit), confirmed by STANDSTILL_SAMPLES statuses after it that
+        stand still (`_stands_still`; a servo jitters at standstill); the drive stays enabled."""
         if self.node is None or not self.enable:
             return
         if self.lost:
@@ -255,9 +254,8 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
             raise TurntableError(f"{self.name}: quick stop sent, not confirmed: link lost ({self.lost})")
         self._set(p.CONTROLWORD, 0x0F | p.CW_HALT)
         self.log.info("turntable stop sent", drive=self.name)
-        self._still = 0
-        deadline = time.monotonic() + confirm_s
-        while self._still < STANDSTILL_SAMPLES:
+        began, deadline = time.monotonic_ns(), time.monotonic() + confirm_s
+        while not self._stood_still_since(began):
             if time.monotonic() > deadline:
                 self.log.critical("turntable did not stop", drive=self.name)
                 raise TurntableError(f"{self.name}: still turning {confirm_s:g} s after halt; quick stop or "
@@ -279,8 +277,7 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
         deadline = time.monotonic() + timeout_s
         read: list[bool] = []
         while True:
-            streamed = [still for at, still in list(self._statuses) if at > began]
-            if _all_still(streamed) or _all_still(read):
+            if self._stood_still_since(began) or _all_still(read):
                 return True
             if time.monotonic() + 2 * self.sdo_timeout_s > deadline:
                 if time.monotonic() > deadline:
@@ -293,17 +290,20 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
             time.sleep(self.sync_period_s)
 
     def _read_once(self, index: int) -> int | None:
-        """One SDO read, no retry (a late answer is flushed), None if there is none or another
-        transfer is under way: for a check that must stay within its time (`_sdo` retries)."""
+        """One SDO read, no retry, None if there is none or another transfer is under way: for a
+        check that must stay within its time (`_sdo` retries)."""
         if not self._sdo_lock.acquire(blocking=False):
             return None
         try:
             return self._var(index, 0).raw
         except Exception:  # noqa: BLE001 - no answer, a garbled one, a lost link: not a reading
-            self.node.sdo.responses = queue.Queue()
             return None
         finally:
             self._sdo_lock.release()
+
+    def _stood_still_since(self, began_ns: int) -> bool:
+        """STANDSTILL_SAMPLES statuses in a row from the stream, processed after began_ns, that stand still."""
+        return _all_still([still for at, still in list(self._statuses) if at > began_ns])
 
     def _stands_still(self, statusword: int, velocity_deg_s: float) -> bool:
         """No velocity, and nothing pending: enabled with its target not reached is a motion that

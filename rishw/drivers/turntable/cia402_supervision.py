@@ -238,5 +238,4 @@ class Supervision:
         self._status_ns = round(pdo_map.timestamp * 1e9) if self._link else time.monotonic_ns()
         self._statusword = pdo_map[p.STATUSWORD].raw
         self._velocity = pdo_map[p.VELOCITY_ACTUAL].raw / self.counts_per_deg
-        self._still = self._still + 1 if abs(self._velocity) < self.standstill_deg_s else 0
         self._statuses.append((time.monotonic_ns(), self._stands_still(self._statusword, self._velocity)))
