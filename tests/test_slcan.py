@@ -113,3 +113,52 @@ def test_what_is_waiting_is_taken_in_one_read_not_byte_by_byte(adapter, monkeypa
     finally:
         monkeypatch.undo()
         bus.shutdown()
+
+
+@pytest.fixture(params=["socket", "pty"])
+def stalled_adapter(request):
+    """The channel of an adapter that takes no byte the bus writes (a hung USB adapter, a stuck bridge)."""
+    if request.param == "socket":
+        server = socket.socket()
+        server.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # small buffers: full after few frames
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        accepted = []
+        threading.Thread(target=lambda: accepted.append(server.accept()[0]), daemon=True).start()
+        yield f"socket://127.0.0.1:{server.getsockname()[1]}"
+        for conn in accepted:
+            conn.close()
+        server.close()
+    else:
+        master, slave = os.openpty()
+        yield os.ttyname(slave)
+        os.close(master)
+        os.close(slave)
+
+
+def test_a_write_the_adapter_never_takes_gives_up_in_bounded_time(stalled_adapter):
+    """python-can's write has no timeout and drains each frame: a stalled adapter blocked a stop forever."""
+    from rishw.drivers.slcan import WRITE_TIMEOUT_S
+    bus = _bus(stalled_adapter)
+    if stalled_adapter.startswith("socket://"):
+        bus.serialPortOrig._socket.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+    frame = can.Message(arbitration_id=0x601, data=bytes(8), is_extended_id=False)
+    try:
+        for sent in range(200_000):
+            began = time.monotonic()
+            try:
+                bus.send(frame)
+            except can.CanOperationError as exc:
+                took = time.monotonic() - began
+                assert "took nothing" in str(exc)
+                break
+        else:
+            pytest.fail("the adapter took 200,000 frames")
+        assert sent > 0, "the first frames fit in the buffers"
+        assert WRITE_TIMEOUT_S - 0.01 <= took < WRITE_TIMEOUT_S + 2.0
+    finally:
+        began = time.monotonic()
+        with pytest.raises(can.CanError):
+            bus.shutdown()  # its "close channel" is refused too: the port is closed all the same
+        assert time.monotonic() - began < WRITE_TIMEOUT_S + 2.0
+        assert not bus.serialPortOrig.is_open

@@ -8,12 +8,19 @@ stream it reads: the drive's heartbeat, waiting in the socket's buffer, was take
 ("no heartbeat from the drive for 803 ms") and the answer to a stop came too late. `SlcanBus`
 takes every byte waiting in one read (as python-can's own fix does, hardbyte/python-can#2028,
 not yet released); every other interface is python-can's own.
+
+It also bounds each write: python-can writes an slcan frame with no write timeout and then waits
+(tcdrain) until the port has sent it, so an adapter that stops taking bytes blocked the thread
+that sends a stop, without end. pyserial's own write timeout will not do: it raises after a
+complete write if its thread got the GIL back late (it checks the clock after each write), which
+on a busy host would kill the heartbeat producer over nothing.
 """
 
 from __future__ import annotations
 
 import os
 import select
+import threading
 import time
 
 import can
@@ -25,6 +32,8 @@ from serial.urlhandler import protocol_socket
 from rishw.drivers.bridge import send_at_once
 
 READ_SIZE = 65536
+WRITE_TIMEOUT_S = 0.25  # the port took no byte for this long: a stalled adapter. A busy 115200-baud
+#                        UART frees room for a frame every few ms; the drive's consumer (400 ms) is the backstop.
 log = structlog.get_logger("rishw.drivers.slcan")
 
 
@@ -40,16 +49,50 @@ class SlcanBus(slcanBus):
     """slcanBus whose `_read` takes all that is waiting at once, from a posix serial port or a
     socket:// one; any other pyserial port (loop://, rfc2217://, spy://, which read or log in
     Python) is read as python-can reads it. On the fast path a line that is not ASCII (a garbled
-    byte) is dropped, not left to block every later read (python-can's read keeps it in its buffer)."""
+    byte) is dropped, not left to block every later read (python-can's read keeps it in its buffer).
+    A write on that path gives up after WRITE_TIMEOUT_S in which the port took nothing."""
 
     def __init__(self, *args, **kwargs) -> None:
+        self._write_lock = threading.Lock()  # frames of two threads must not interleave in a partial write
         super().__init__(*args, **kwargs)
         port = self.serialPortOrig
         self._fd = port.fileno() if type(port) in (serialposix.Serial, protocol_socket.Serial) else None
+        self._out_fd = self._fd
 
     def shutdown(self) -> None:
         self._fd = None  # a receive thread still in _read must not read a descriptor reused by then
-        super().shutdown()
+        try:
+            super().shutdown()  # writes "close channel", then closes the port
+        except can.CanError:
+            self.serialPortOrig.close()  # an adapter that took no "close channel" is closed all the same
+            raise
+
+    def _write(self, string: str) -> None:
+        fd = getattr(self, "_out_fd", None)  # not yet set while the base class opens the adapter
+        if fd is None:
+            return super()._write(string)
+        data = memoryview(string.encode() + self.LINE_TERMINATOR)
+        deadline = time.monotonic() + WRITE_TIMEOUT_S
+        if not self._write_lock.acquire(timeout=WRITE_TIMEOUT_S):
+            raise can.CanOperationError(f"Could not write to serial device: another write held it {WRITE_TIMEOUT_S} s")
+        try:
+            while data:
+                if not self.serialPortOrig.is_open:
+                    raise can.CanOperationError("Could not write to serial device: the bus is shut down")
+                try:
+                    data = data[os.write(fd, data):]
+                    continue
+                except BlockingIOError:
+                    pass
+                except OSError as exc:
+                    raise can.CanOperationError(f"Could not write to serial device: {exc}") from exc
+                left = deadline - time.monotonic()
+                if left <= 0:  # only a write the port refused counts as late, never a thread that woke late
+                    raise can.CanOperationError(
+                        f"Could not write to serial device: the adapter took nothing for {WRITE_TIMEOUT_S} s")
+                select.select([], [fd], [], left)
+        finally:
+            self._write_lock.release()
 
     def _read(self, timeout: float | None) -> str | None:
         """One reply or frame with its terminator (CR, or BEL for an error), as slcanBus returns it."""
