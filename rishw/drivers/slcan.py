@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import os
 import select
-import threading
 import time
 
 import can
@@ -53,11 +52,12 @@ class SlcanBus(slcanBus):
     A write on that path gives up after WRITE_TIMEOUT_S in which the port took nothing."""
 
     def __init__(self, *args, **kwargs) -> None:
-        self._write_lock = threading.Lock()  # frames of two threads must not interleave in a partial write
         super().__init__(*args, **kwargs)
+        self._fd = self._port_fd()
+
+    def _port_fd(self) -> int | None:
         port = self.serialPortOrig
-        self._fd = port.fileno() if type(port) in (serialposix.Serial, protocol_socket.Serial) else None
-        self._out_fd = self._fd
+        return port.fileno() if type(port) in (serialposix.Serial, protocol_socket.Serial) and port.is_open else None
 
     def shutdown(self) -> None:
         self._fd = None  # a receive thread still in _read must not read a descriptor reused by then
@@ -68,31 +68,28 @@ class SlcanBus(slcanBus):
             raise
 
     def _write(self, string: str) -> None:
-        fd = getattr(self, "_out_fd", None)  # not yet set while the base class opens the adapter
+        fd = self._port_fd()  # also for what the base class writes as it opens the adapter
         if fd is None:
             return super()._write(string)
+        # No lock, as in python-can: a frame is one os.write unless the port is all but full, and
+        # a lock would make the SYNC thread (SCHED_FIFO) wait for a preempted SDO caller.
         data = memoryview(string.encode() + self.LINE_TERMINATOR)
         deadline = time.monotonic() + WRITE_TIMEOUT_S
-        if not self._write_lock.acquire(timeout=WRITE_TIMEOUT_S):
-            raise can.CanOperationError(f"Could not write to serial device: another write held it {WRITE_TIMEOUT_S} s")
-        try:
-            while data:
-                if not self.serialPortOrig.is_open:
-                    raise can.CanOperationError("Could not write to serial device: the bus is shut down")
-                try:
-                    data = data[os.write(fd, data):]
-                    continue
-                except BlockingIOError:
-                    pass
-                except OSError as exc:
-                    raise can.CanOperationError(f"Could not write to serial device: {exc}") from exc
-                left = deadline - time.monotonic()
-                if left <= 0:  # only a write the port refused counts as late, never a thread that woke late
-                    raise can.CanOperationError(
-                        f"Could not write to serial device: the adapter took nothing for {WRITE_TIMEOUT_S} s")
-                select.select([], [fd], [], left)
-        finally:
-            self._write_lock.release()
+        while data:
+            if not self.serialPortOrig.is_open:
+                raise can.CanOperationError("Could not write to serial device: the bus is shut down")
+            try:
+                data = data[os.write(fd, data):]
+                continue
+            except BlockingIOError:
+                pass
+            except OSError as exc:
+                raise can.CanOperationError(f"Could not write to serial device: {exc}") from exc
+            left = deadline - time.monotonic()
+            if left <= 0:  # only a write the port refused counts as late, never a thread that woke late
+                raise can.CanOperationError(
+                    f"Could not write to serial device: the adapter took nothing for {WRITE_TIMEOUT_S} s")
+            select.select([], [fd], [], left)
 
     def _read(self, timeout: float | None) -> str | None:
         """One reply or frame with its terminator (CR, or BEL for an error), as slcanBus returns it."""
