@@ -222,6 +222,32 @@ def test_a_receive_thread_that_hands_nothing_on_stops_the_drive(chamber):
             tt.run(5)
 
 
+def test_statuses_read_late_are_old_news_not_a_fresh_standstill(chamber):
+    """A stop is confirmed by statuses measured after it (each at the SYNC it answers): a backlog
+    the receive thread reads late (held here in a listener, as a busy host holds it) counted as
+    fresh when a status was stamped as it was processed."""
+    endpoints, backdoor = chamber
+    with can_turntable(endpoints) as tt:
+        held, release = threading.Event(), threading.Event()
+
+        def hold(sample):
+            if not held.is_set():
+                held.set()
+                release.wait(1.0)
+        tt.add_listener(hold)
+        assert held.wait(2.0)
+        time.sleep(0.15)  # the statuses of these SYNCs wait in the socket, unread
+        began = time.monotonic_ns()
+        release.set()
+        wait_until(lambda: tt._status_ns > began, 2.0, "the backlog was never read")
+        time.sleep(0.02)
+        fresh = [measured for measured, _ in list(tt._statuses) if measured > began]
+        syncs_after = [index for index, sent in list(tt._syncs) if sent > began]
+        assert len(fresh) <= len(syncs_after), (len(fresh), len(syncs_after))
+        tt.stop()  # confirmed by statuses that came after
+        assert not backdoor.call("turntable")["moving"]
+
+
 def test_a_dead_can_link_process_is_a_lost_link_and_the_drive_stops(chamber):
     endpoints, backdoor = chamber
     with can_turntable(endpoints, can_link=True) as tt:

@@ -97,7 +97,7 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
         self._drive_nmt: int | None = None
         self._statusword = 0
         self._velocity = 0.0
-        self._statuses: deque = deque(maxlen=16)  # (CLOCK_MONOTONIC ns processed, stands still) per TPDO2
+        self._statuses: deque = deque(maxlen=16)  # (CLOCK_MONOTONIC ns measured, stands still) per TPDO2
         self._syncs: deque = deque(maxlen=64)  # (index, CLOCK_MONOTONIC ns just before the SYNC was sent)
         self._sync_index = 0
         self._last_sample_sync = -1
@@ -266,7 +266,7 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
 
     def seen_standing_still(self, timeout_s: float) -> bool:
         """STANDSTILL_SAMPLES statuses in a row that stand still (`_stands_still`: no velocity, and
-        no motion pending), processed after this call within timeout_s, from the stream or by SDO
+        no motion pending), measured after this call began, within timeout_s, from the stream or by SDO
         (a drive whose error behaviour, 0x1029, is pre-operational stops its PDOs after a heartbeat
         loss; SDO still answers); also with the link lost: the drive's consumer, missing our
         heartbeat, stopped it, and a link that comes back says so. What it says, not a guess.
@@ -302,8 +302,8 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
             self._sdo_lock.release()
 
     def _stood_still_since(self, began_ns: int) -> bool:
-        """STANDSTILL_SAMPLES statuses in a row from the stream, processed after began_ns, that stand still."""
-        return _all_still([still for at, still in list(self._statuses) if at > began_ns])
+        """STANDSTILL_SAMPLES statuses in a row from the stream, measured after began_ns, that stand still."""
+        return _all_still([still for measured, still in list(self._statuses) if measured > began_ns])
 
     def _stands_still(self, statusword: int, velocity_deg_s: float) -> bool:
         """No velocity, and nothing pending: enabled with its target not reached is a motion that
