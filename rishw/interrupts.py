@@ -11,7 +11,10 @@ import sys
 import threading
 from contextlib import contextmanager
 
+import structlog
+
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+log = structlog.get_logger("rishw.interrupts")
 ESTOP = signal.SIGUSR1  # the daemon's emergency stop of a `rishw run`: quick stop, not a halt
 
 
@@ -58,12 +61,19 @@ def held():
         yield
         return
     _state["held"] += 1
+    failure = None
     try:
         yield
+    except Exception as exc:
+        failure = exc
+        raise
     finally:
         _state["held"] -= 1
         if not _state["held"] and _state["pending"] is not None:
             signum, _state["pending"] = _state["pending"], None
+            if failure is not None:  # the signal ends the run; the failure is said, not only the context
+                log.error("a read failed while a signal was held; ending for the signal",
+                          signal=signal.Signals(signum).name, error=f"{type(failure).__name__}: {failure}")
             raise Interrupted(signum)
 
 

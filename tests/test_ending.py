@@ -85,13 +85,14 @@ def test_a_signal_during_a_held_read_raises_as_the_read_ends_and_only_in_the_mai
                     time.sleep(0.01)  # the handler runs here, and does not raise
                 kept.append("decoded")
         assert kept == ["decoded"]
-    with signals_raise(signals=(signal.SIGINT,)):
+    with signals_raise(signals=(signal.SIGINT,)), structlog.testing.capture_logs() as logged:
         with pytest.raises(Interrupted) as raised:  # a read that fails as well: the signal still ends it
             with held():
                 os.kill(os.getpid(), signal.SIGINT)
                 time.sleep(0.01)
                 raise OSError("port lost")
         assert isinstance(raised.value.__context__, OSError)
+        assert [(e["log_level"], e["signal"], e["error"]) for e in logged] == [("error", "SIGINT", "OSError: port lost")]
         with stopping(), held():
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.01)  # said, not raised, also as the read ends
