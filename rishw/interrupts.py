@@ -11,10 +11,7 @@ import sys
 import threading
 from contextlib import contextmanager
 
-import structlog
-
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-log = structlog.get_logger("rishw.interrupts")
 ESTOP = signal.SIGUSR1  # the daemon's emergency stop of a `rishw run`: quick stop, not a halt
 
 
@@ -31,6 +28,12 @@ class Interrupted(KeyboardInterrupt):
     def ended(self) -> str:
         """Why a run ended, for its summary: a Ctrl-C (and the daemon's abort, the same SIGINT) aborts."""
         return "aborted" if self.signum == signal.SIGINT else self.signal_name
+
+    @property
+    def failure(self) -> Exception | None:
+        """What failed as the signal came (a port read whose signal was held): the run ends for
+        the signal, and says this too, once the turntable is stopped (a log line can block)."""
+        return self.__context__ if isinstance(self.__context__, Exception) else None
 
     @property
     def exit_code(self) -> int:
@@ -61,19 +64,12 @@ def held():
         yield
         return
     _state["held"] += 1
-    failure = None
     try:
         yield
-    except Exception as exc:
-        failure = exc
-        raise
     finally:
         _state["held"] -= 1
         if not _state["held"] and _state["pending"] is not None:
             signum, _state["pending"] = _state["pending"], None
-            if failure is not None:  # the signal ends the run; the failure is said, not only the context
-                log.error("a read failed while a signal was held; ending for the signal",
-                          signal=signal.Signals(signum).name, error=f"{type(failure).__name__}: {failure}")
             raise Interrupted(signum)
 
 

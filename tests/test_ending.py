@@ -85,14 +85,13 @@ def test_a_signal_during_a_held_read_raises_as_the_read_ends_and_only_in_the_mai
                     time.sleep(0.01)  # the handler runs here, and does not raise
                 kept.append("decoded")
         assert kept == ["decoded"]
-    with signals_raise(signals=(signal.SIGINT,)), structlog.testing.capture_logs() as logged:
+    with signals_raise(signals=(signal.SIGINT,)):
         with pytest.raises(Interrupted) as raised:  # a read that fails as well: the signal still ends it
             with held():
                 os.kill(os.getpid(), signal.SIGINT)
                 time.sleep(0.01)
                 raise OSError("port lost")
-        assert isinstance(raised.value.__context__, OSError)
-        assert [(e["log_level"], e["signal"], e["error"]) for e in logged] == [("error", "SIGINT", "OSError: port lost")]
+        assert isinstance(raised.value.failure, OSError), "said by the run once the turntable is stopped"
         with stopping(), held():
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.01)  # said, not raised, also as the read ends

@@ -76,6 +76,7 @@ class Run:
         self._was_at_speed = False
         self._host_steps: HostTimedSteps | None = None
         self._device_steps: DeviceTimedSteps | None = None
+        self._failure_at_signal: Exception | None = None
 
     # ------------------------------------------------------------------ the whole run
     def execute(self) -> RunResult:
@@ -103,7 +104,7 @@ class Run:
             self._kickoff()
             self._complete(fit)
         except Interrupted as exc:
-            ended = exc.ended
+            ended, self._failure_at_signal = exc.ended, exc.failure
             raise
         except KeyboardInterrupt:
             ended = "aborted"
@@ -297,6 +298,9 @@ class Run:
                     quick, stopped = True, self._emergency_stop()
                 (log.info if stopped else log.error)(STOPPED if stopped else UNCONFIRMED, why=ended,
                                                      quick_stop=quick)
+            if self._failure_at_signal is not None:  # the run ends for the signal; this failed too
+                failure = self._failure_at_signal
+                log.error("failed as the signal came", why=ended, error=f"{type(failure).__name__}: {failure}")
             self.turntable.remove_listener(listener)
             ender.join(END_STEPS_S)
             if ender.is_alive():
