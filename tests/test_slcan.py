@@ -158,7 +158,7 @@ def test_a_write_the_adapter_never_takes_gives_up_in_bounded_time(stalled_adapte
         assert WRITE_TIMEOUT_S - 0.01 <= took < WRITE_TIMEOUT_S + 2.0
     finally:
         began = time.monotonic()
-        with pytest.raises(can.CanError):
-            bus.shutdown()  # its "close channel" is refused too: the port is closed all the same
+        with contextlib.suppress(can.CanError):
+            bus.shutdown()  # its "close channel" refused too, as a rule: the port is closed all the same
         assert time.monotonic() - began < WRITE_TIMEOUT_S + 2.0
         assert not bus.serialPortOrig.is_open

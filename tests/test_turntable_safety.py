@@ -241,11 +241,29 @@ def test_statuses_read_late_are_old_news_not_a_fresh_standstill(chamber):
         release.set()
         wait_until(lambda: tt._status_ns > began, 2.0, "the backlog was never read")
         time.sleep(0.02)
-        fresh = [measured for measured, _ in list(tt._statuses) if measured > began]
+        fresh = [measured for _, measured, _ in list(tt._statuses) if measured > began]
         syncs_after = [index for index, sent in list(tt._syncs) if sent > began]
         assert len(fresh) <= len(syncs_after), (len(fresh), len(syncs_after))
         tt.stop()  # confirmed by statuses that came after
         assert not backdoor.call("turntable")["moving"]
+
+
+def test_a_standstill_is_fresh_statuses_in_a_row_and_any_read_since_that_moves_starts_it_again():
+    tt = Cia402Turntable("socket://127.0.0.1:9")  # never opened: the rule alone
+    began = 1_000
+
+    def stood_still(*statuses) -> bool:  # (processed, measured, stands still)
+        tt._statuses.clear()
+        tt._statuses.extend(statuses)
+        return tt._stood_still_since(began)
+    fresh = [(began + i, began + i, True) for i in (1, 2, 3)]
+    assert stood_still(*fresh)
+    assert not stood_still(*fresh[:2]), "two are not three"
+    assert not stood_still(*[(began + i, began - 5, True) for i in (1, 2, 3)]), "read after, measured before"
+    assert not stood_still(fresh[0], (began + 2, began + 2, False), *fresh[1:]), "a moving one between"
+    assert not stood_still(*fresh[:2], (began + 3, began - 5, False)), "old news that it moved counts too"
+    assert not stood_still(fresh[0], (began + 2, 0, True), *fresh[1:]), "one whose position was lost"
+    assert stood_still((began - 9, began - 9, False), (began + 1, began - 5, True), *fresh), "before the call: not read"
 
 
 def test_a_dead_can_link_process_is_a_lost_link_and_the_drive_stops(chamber):

@@ -33,6 +33,14 @@ from rishw.drivers.bridge import send_at_once
 READ_SIZE = 65536
 WRITE_TIMEOUT_S = 0.25  # the port took no byte for this long: a stalled adapter. A busy 115200-baud
 #                        UART frees room for a frame every few ms; the drive's consumer (400 ms) is the backstop.
+FRAME_TIMEOUT_S = 1.0  # nor does a frame that goes out a byte at a time for this long
+
+
+def _ready(fd: int, event: int, timeout_s: float | None) -> bool:
+    """poll, not select: a descriptor numbered 1024 or more is valid here too."""
+    poller = select.poll()
+    poller.register(fd, event)
+    return bool(poller.poll(None if timeout_s is None else timeout_s * 1000))
 log = structlog.get_logger("rishw.drivers.slcan")
 
 
@@ -63,20 +71,20 @@ class SlcanBus(slcanBus):
         self._fd = None  # a receive thread still in _read must not read a descriptor reused by then
         try:
             super().shutdown()  # writes "close channel", then closes the port
-        except can.CanError:
-            self.serialPortOrig.close()  # an adapter that took no "close channel" is closed all the same
-            raise
+        finally:
+            if self.serialPortOrig.is_open:  # an adapter that took no "close channel" is closed all the same
+                self.serialPortOrig.close()
 
     def _write(self, string: str) -> None:
-        fd = self._port_fd()  # also for what the base class writes as it opens the adapter
-        if fd is None:
+        if self._port_fd() is None:  # also for what the base class writes as it opens the adapter
             return super()._write(string)
         # No lock, as in python-can: a frame is one os.write unless the port is all but full, and
         # a lock would make the SYNC thread (SCHED_FIFO) wait for a preempted SDO caller.
         data = memoryview(string.encode() + self.LINE_TERMINATOR)
-        deadline = time.monotonic() + WRITE_TIMEOUT_S
+        began = time.monotonic()
         while data:
-            if not self.serialPortOrig.is_open:
+            fd = self._port_fd()  # each time: a port closed meanwhile (its number reused) is not written
+            if fd is None:
                 raise can.CanOperationError("Could not write to serial device: the bus is shut down")
             try:
                 data = data[os.write(fd, data):]
@@ -85,11 +93,11 @@ class SlcanBus(slcanBus):
                 pass
             except OSError as exc:
                 raise can.CanOperationError(f"Could not write to serial device: {exc}") from exc
-            left = deadline - time.monotonic()
-            if left <= 0:  # only a write the port refused counts as late, never a thread that woke late
+            # refused: a port that takes nothing for WRITE_TIMEOUT_S, or a frame in dribbles for
+            # FRAME_TIMEOUT_S, is stalled; never a thread that merely woke late after a write
+            if time.monotonic() - began > FRAME_TIMEOUT_S or not _ready(fd, select.POLLOUT, WRITE_TIMEOUT_S):
                 raise can.CanOperationError(
                     f"Could not write to serial device: the adapter took nothing for {WRITE_TIMEOUT_S} s")
-            select.select([], [fd], [], left)
 
     def _read(self, timeout: float | None) -> str | None:
         """One reply or frame with its terminator (CR, or BEL for an error), as slcanBus returns it."""
@@ -105,7 +113,7 @@ class SlcanBus(slcanBus):
                 raise can.CanOperationError("Could not read from serial device: the bus is shut down")
             left = None if deadline is None else max(0.0, deadline - time.monotonic())
             try:
-                if not select.select([fd], [], [], left)[0]:
+                if not _ready(fd, select.POLLIN, left):
                     return None
                 chunk = os.read(fd, READ_SIZE)
             except BlockingIOError:

@@ -97,8 +97,11 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
         self._drive_nmt: int | None = None
         self._statusword = 0
         self._velocity = 0.0
-        self._statuses: deque = deque(maxlen=16)  # (CLOCK_MONOTONIC ns measured, stands still) per TPDO2
-        self._syncs: deque = deque(maxlen=64)  # (index, CLOCK_MONOTONIC ns just before the SYNC was sent)
+        self._statuses: deque = deque(maxlen=16)  # (ns processed, ns measured or 0, stands still) per TPDO2
+        self._position_measured = 0  # the instant of the position just taken, for the status after it
+        # (index, CLOCK_MONOTONIC ns just before the SYNC was sent): as many as a stream read late
+        # but not yet stale may answer, so that none is matched to a later SYNC than its own
+        self._syncs: deque = deque(maxlen=math.ceil(1.5 * self.stale_after_s / sync_period_s) + 16)
         self._sync_index = 0
         self._last_sample_sync = -1
         self._offsets: deque = deque(maxlen=200)  # with a drive-side sample time: host_rx_ns - drive_ns
@@ -302,8 +305,17 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
             self._sdo_lock.release()
 
     def _stood_still_since(self, began_ns: int) -> bool:
-        """STANDSTILL_SAMPLES statuses in a row from the stream, measured after began_ns, that stand still."""
-        return _all_still([still for measured, still in list(self._statuses) if measured > began_ns])
+        """STANDSTILL_SAMPLES statuses in a row from the stream, measured after began_ns, that stand
+        still; one read since then that does not, or whose instant is not known, starts the row again."""
+        row = 0
+        for processed, measured, still in list(self._statuses):
+            if processed <= began_ns:
+                continue
+            if not still or not measured:
+                row = 0
+            elif measured > began_ns:
+                row += 1
+        return row >= STANDSTILL_SAMPLES
 
     def _stands_still(self, statusword: int, velocity_deg_s: float) -> bool:
         """No velocity, and nothing pending: enabled with its target not reached is a motion that

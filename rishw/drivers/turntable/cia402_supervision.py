@@ -213,8 +213,10 @@ class Supervision:
                 sync = self._sync_of(received, counts / self.counts_per_deg)
                 if sync is None:
                     self.dropped_samples += 1  # no SYNC it could answer: not trusted
+                    self._position_measured = 0
                     return
                 self._last_sample_sync, t = sync
+            self._position_measured = int(t)
             self._stream_ns = received
             self._publish(PositionSample(int(t), counts / self.counts_per_deg, self._velocity, received))
         except Exception as exc:  # noqa: BLE001 - an exception here would stop canopen's receive thread
@@ -238,13 +240,7 @@ class Supervision:
         self._status_ns = round(pdo_map.timestamp * 1e9) if self._link else time.monotonic_ns()
         self._statusword = pdo_map[p.STATUSWORD].raw
         self._velocity = pdo_map[p.VELOCITY_ACTUAL].raw / self.counts_per_deg
-        self._statuses.append((self._measured_ns(self._status_ns), self._stands_still(self._statusword, self._velocity)))
-
-    def _measured_ns(self, received_ns: int) -> int:
-        """When a status arriving at received_ns was measured: at the SYNC of the position that came
-        just before it (TPDO1 goes before TPDO2 on the bus, both at one SYNC). Not its arrival: a
-        backlog read late is old news. 0 (never fresh) when that position is missing."""
-        last = self.samples[-1] if self.samples else None
-        if last is None or not 0 <= received_ns - last.received_ns < self.sync_period_s * 1e9:
-            return 0
-        return last.t_ns
+        # measured with the position just before it (TPDO1 goes before TPDO2, both at one SYNC),
+        # not when read: a backlog read late is old news. 0 (not known) if that position was lost
+        measured, self._position_measured = self._position_measured, 0
+        self._statuses.append((time.monotonic_ns(), measured, self._stands_still(self._statusword, self._velocity)))
