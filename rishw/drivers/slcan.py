@@ -30,6 +30,7 @@ from serial.urlhandler import protocol_socket
 
 from rishw.drivers.bridge import send_at_once
 
+log = structlog.get_logger("rishw.drivers.slcan")
 READ_SIZE = 65536
 WRITE_TIMEOUT_S = 0.25  # the port took no byte for this long: a stalled adapter. A busy 115200-baud
 #                        UART frees room for a frame every few ms; the drive's consumer (400 ms) is the backstop.
@@ -41,7 +42,6 @@ def _ready(fd: int, event: int, timeout_s: float | None) -> bool:
     poller = select.poll()
     poller.register(fd, event)
     return bool(poller.poll(None if timeout_s is None else timeout_s * 1000))
-log = structlog.get_logger("rishw.drivers.slcan")
 
 
 def open_bus(interface: str, channel: str, bitrate: int, **kwargs) -> can.BusABC:

@@ -190,17 +190,21 @@ class Supervision:
         than the latest SYNC sent before it arrived. When a slow link leaves several candidates
         and the table turns, the angle turned since the previous sample says which."""
         syncs = list(self._syncs)  # appended by the SYNC thread meanwhile
-        sent = dict(syncs)
-        candidates = [index for index, t in syncs if t <= received and index > self._last_sample_sync]
+        if not syncs:
+            return None
+        # the indices run on by one, so the SYNCs after the previous sample's start here: a scan
+        # of the few after it, not of the whole record (1.5 x stale_after_s of SYNCs)
+        first = syncs[0][0]
+        candidates = [sync for sync in syncs[max(0, self._last_sample_sync + 1 - first):] if sync[1] <= received]
         if not candidates:
             return None
-        index = candidates[0]
-        if len(candidates) > 1 and self._last_sample_sync in sent and self.samples \
+        chosen = candidates[0]
+        if len(candidates) > 1 and self._last_sample_sync >= first and self.samples \
                 and abs(self._velocity * self.sync_period_s) * self.counts_per_deg >= 5:
             turned_s = (angle - self.samples[-1].angle_deg) / self._velocity
-            previous = sent[self._last_sample_sync]
-            index = min(candidates, key=lambda c: abs((sent[c] - previous) / 1e9 - turned_s))
-        return index, sent[index]
+            previous = syncs[self._last_sample_sync - first][1]
+            chosen = min(candidates, key=lambda sync: abs((sync[1] - previous) / 1e9 - turned_s))
+        return chosen
 
     def _on_position(self, pdo_map) -> None:
         try:
