@@ -3,22 +3,26 @@ the true latch instants and the true turntable angle at them."""
 
 from __future__ import annotations
 
+import collections
 import json
 import os
 import signal
 import threading
 import time
 
+import firmware_protocol as fp
 import numpy as np
 import pytest
 
 from emulator_process import emulator
 from rishw import config, logs
+from rishw.drivers.ris import RisNakError
 from rishw.emulators.backdoor import BackdoorClient
 from rishw.errors import ConfigError
 from rishw.interrupts import ESTOP, SIGNALS, signals_raise
 from rishw.session import SessionSpec, connect, emulated_sections, run, sections_from_endpoints
 from rishw.session.analysis import samples_from_readings
+from rishw.session.device_timing import HORIZON_S
 from rishw.store import read_run
 from toggling_plan import toggling_plan
 
@@ -345,6 +349,46 @@ def test_an_aperture_longer_than_the_meters_timeout_allows_is_refused_before_any
     finally:
         inst.powermeter.timeout_ms = timeout_ms
     assert backdoor.call("turntable")["position_deg"] == at_deg and not any(tmp_path.iterdir())
+
+
+def test_latched_reports_read_late_do_not_hold_the_bookings_back(chamber, tmp_path):
+    """The device frees a place in its queue at each latch, whenever its LATCHED report is read:
+    reports read late (held here for longer than the queue covers; 100-175 ms late at 5 ms steps
+    in the benchmark) throttled the bookings, counted as still queued, and steps went late."""
+    inst, backdoor = chamber
+    period, steps, hold_s = 0.01, 160, 0.6  # the queue (31 bookings) covers 0.31 s
+    plan = toggling_plan(config.load(None).surface, steps, period, 5.0, -10.0)
+    read_events, nothing, hold = inst.ris.read_events, collections.deque(), {"handed": 0, "until": None}
+
+    def late_reports():
+        events = read_events()  # read off the port as ever, handed on late
+        if hold["until"] is None:
+            hold["handed"] += len(events)  # the caller takes them all
+            if hold["handed"] >= 30:
+                hold["from_ns"], hold["until"] = time.monotonic_ns(), time.monotonic() + hold_s
+        return nothing if hold["until"] and time.monotonic() < hold["until"] else events
+
+    schedule, refused = inst.ris.schedule, []
+
+    def full_once(t_us, rows):  # a device whose queue is still full (a latch of it ran late): next turn
+        if hold["until"] is not None and not refused:
+            refused.append(t_us)
+            raise RisNakError("the queue of scheduled latches is full", fp.NakCode.QUEUE_FULL)
+        return schedule(t_us, rows)
+
+    inst.ris.read_events, inst.ris.schedule = late_reports, full_once
+    try:
+        result = run(SessionSpec(name="t", plan="row-by-row", from_deg=-10.0, to_deg=plan.move.to_deg, speed_deg_s=5.0,
+                                 clock_history_s=HISTORY_S), config.load(None), inst, tmp_path, plan=plan)
+    finally:
+        del inst.ris.read_events, inst.ris.schedule
+    s = result.summary
+    assert hold["until"] is not None and refused, "the reports were held, a booking refused"
+    assert s["ended"] == "done" and s["steps_latched"] == steps
+    held_ns = (hold["from_ns"], hold["from_ns"] + (hold_s + HORIZON_S) * 1e9)  # and what was booked after it
+    late = [st["index"] for st in s["steps_detail"] if st["late"] and held_ns[0] <= st["planned_ns"] <= held_ns[1]]
+    assert late == [], "booked late while the reports were"
+    assert not backdoor.call("turntable")["moving"]
 
 
 def test_device_timing_rejoins_the_plan_after_a_stall(chamber, tmp_path):

@@ -11,7 +11,8 @@ cancel's round trip). Between two steps 62.5 ms apart that is two thirds of each
 plan whose steps are closer than REBOOK_LEAD_S never rebooks, and is kept right by booking no
 further ahead than HORIZON_S. A step predicted in the past is still booked, as soon as
 possible, and counted late; when several are (the bookings fell behind), they go in one
-booking, so the run rejoins the plan. LATCHED reports say when each latch ran.
+booking, so the run rejoins the plan. LATCHED reports say when each latch ran; a booking whose
+instant has passed has left the device's queue before its report is read.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ HORIZON_S = 0.3  # book a step this long before its instant: fresh predictions, 
 MIN_LEAD_S = 0.03  # the soonest a booking can be for (the frame's way there, a retransmission)
 RESCHEDULE_US = 300.0  # a prediction that moved more than this rebooks what is pending
 REBOOK_LEAD_S = MIN_LEAD_S + 0.01  # and a CANCEL_SCHEDULE's round trip (3.8 ms median at 115200 baud)
+SLOT_FREED_NS = 2_000_000  # a booking this far past its instant has left the device's queue, reported or not
 LOOP_S = 0.002
 T0_SAMPLES = 50  # sync = "time": t0 fixed from a line through at least this many positions (0.5 s at 100 Hz)
 
@@ -137,12 +139,16 @@ class DeviceTimedSteps(TimedSteps):
             log.info("steps rebooked: the predicted instants moved", steps=[s.index for s in pending],
                      by_us=round(max(abs(s.planned_ns - s.scheduled_ns) for s in moved) / 1e3, 1))
             pending, self.last_booked_ns = [], 0
-        slots = len({s.seq for s in pending})  # a booking of several steps takes one place
+        # the device's queue holds what is still to latch: a booking of several steps takes one
+        # place, and one whose instant has passed none, though its LATCHED report is not read yet
+        # (a loop busy booking reads none: up to 35 steps latched and unread in the 5 ms benchmark)
+        slots = len({s.seq for s in pending if s.scheduled_ns > now - SLOT_FREED_NS})
         todo = [s for s in window if s.seq is None and s.latched_us is None]
         while todo and slots < queue_room:  # in order: a later step never goes before an earlier one
             batch, rows = self._overdue(todo, slots)
             todo = todo[len(batch):]
-            self._book_batch(batch, rows)
+            if not self._book_batch(batch, rows):
+                break
             slots += 1
 
     def _overdue(self, todo: list, queued: int) -> tuple[list, dict]:
@@ -163,7 +169,9 @@ class DeviceTimedSteps(TimedSteps):
                         late_ms=round((soonest - batch[0].planned_ns) / 1e6, 1), queued=queued)
         return batch, rows
 
-    def _book_batch(self, batch: list, rows: dict) -> None:
+    def _book_batch(self, batch: list, rows: dict) -> bool:
+        """Whether it is booked: a device whose queue is still full (a latch of it not yet run)
+        takes it at the next turn of the loop."""
         fit = self.ris.clock
         with self.lock:  # the instant is taken with the port held: waiting for it makes no step late
             at_ns = max(batch[0].planned_ns, soonest_booking_ns(), self.last_booked_ns)
@@ -171,6 +179,8 @@ class DeviceTimedSteps(TimedSteps):
                 try:
                     seq = self.ris.schedule(round(fit.device_us(at_ns)), rows).seq
                 except RisNakError as exc:
+                    if exc.code == fp.NakCode.QUEUE_FULL:
+                        return False
                     if exc.code != fp.NakCode.TIME_PAST:
                         raise
                     # the request reached the device after its instant (a retransmission, a stall):
@@ -183,6 +193,7 @@ class DeviceTimedSteps(TimedSteps):
                     self._booked(batch, self.ris.sending_seq, at_ns)
                 raise
         self._booked(batch, seq, at_ns)
+        return True
 
     def _booked(self, batch: list, seq: int, at_ns: int) -> None:
         self.last_booked_ns = at_ns  # the next booking is not for an earlier instant
