@@ -388,6 +388,8 @@ def test_latched_reports_read_late_do_not_hold_the_bookings_back(chamber, tmp_pa
     held_ns = (hold["from_ns"], hold["from_ns"] + (hold_s + HORIZON_S) * 1e9)  # and what was booked after it
     late = [st["index"] for st in s["steps_detail"] if st["late"] and held_ns[0] <= st["planned_ns"] <= held_ns[1]]
     assert late == [], "booked late while the reports were"
+    booked_us = [st["scheduled_us"] for st in s["steps_detail"]]
+    assert booked_us == sorted(booked_us) and all(st["crc_ok"] for st in s["steps_detail"]), "in order, each as planned"
     assert not backdoor.call("turntable")["moving"]
 
 

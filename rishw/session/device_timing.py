@@ -99,6 +99,7 @@ class DeviceTimedSteps(TimedSteps):
         super().__init__(run, fit)
         self.by_seq: dict[int, list] = {}  # a booking's seq -> its steps
         self.last_booked_ns = 0
+        self.refused = 0  # QUEUE_FULL refusals in a row
 
     def execute(self, deadline_s: float) -> None:
         """Until every step has latched; an error if one has not by deadline_s (monotonic)."""
@@ -170,30 +171,44 @@ class DeviceTimedSteps(TimedSteps):
         return batch, rows
 
     def _book_batch(self, batch: list, rows: dict) -> bool:
-        """Whether it is booked: a device whose queue is still full (a latch of it not yet run)
-        takes it at the next turn of the loop."""
-        fit = self.ris.clock
+        """Whether it is booked: a device whose queue is still full takes it at the next turn."""
         with self.lock:  # the instant is taken with the port held: waiting for it makes no step late
             at_ns = max(batch[0].planned_ns, soonest_booking_ns(), self.last_booked_ns)
             try:
                 try:
-                    seq = self.ris.schedule(round(fit.device_us(at_ns)), rows).seq
+                    seq = self._schedule(at_ns, rows)
                 except RisNakError as exc:
-                    if exc.code == fp.NakCode.QUEUE_FULL:
-                        return False
                     if exc.code != fp.NakCode.TIME_PAST:
                         raise
                     # the request reached the device after its instant (a retransmission, a stall):
                     # booked again, further ahead, and counted late; never dropped
                     at_ns = time.monotonic_ns() + int(3 * MIN_LEAD_S * 1e9)
-                    seq = self.ris.schedule(round(fit.device_us(at_ns)), rows).seq
+                    seq = self._schedule(at_ns, rows)
                     log.warning("step booked too late for the device; booked again", step=batch[0].index)
             except KeyboardInterrupt:  # a signal mid-request: it may reach the device and latch before the cancel
                 if self.ris.sending_seq is not None:
                     self._booked(batch, self.ris.sending_seq, at_ns)
                 raise
+        if seq is None:
+            return False
         self._booked(batch, seq, at_ns)
         return True
+
+    def _schedule(self, at_ns: int, rows: dict) -> int | None:
+        """The booking's seq, or None if the device's queue is full: its latches run later than
+        the clock fit says (by over SLOT_FREED_NS), said once for each spell of refusals."""
+        try:
+            seq = self.ris.schedule(round(self.ris.clock.device_us(at_ns)), rows).seq
+        except RisNakError as exc:
+            if exc.code != fp.NakCode.QUEUE_FULL:
+                raise
+            if not self.refused:
+                log.warning("the device's queue of timed latches is full: booking again at the next turn; "
+                            "is the clock fit off by more than 2 ms?")
+            self.refused += 1
+            return None
+        self.refused = 0
+        return seq
 
     def _booked(self, batch: list, seq: int, at_ns: int) -> None:
         self.last_booked_ns = at_ns  # the next booking is not for an earlier instant
