@@ -105,6 +105,7 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
         self._sync_index = 0
         self._last_sample_sync = -1
         self._offsets: deque = deque(maxlen=200)  # with a drive-side sample time: host_rx_ns - drive_ns
+        self._drive_offset: int | None = None  # the offset the stamps use
         self._threads: list[threading.Thread] = []
         self._running = False
         self._heartbeat_on = False

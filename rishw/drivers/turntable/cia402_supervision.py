@@ -227,9 +227,16 @@ class Supervision:
             self.log.error("turntable position not decoded", drive=self.name, error=str(exc))
 
     def _drive_time(self, drive_ns: int, received: int) -> int:
-        """The drive's 32-bit microsecond clock, unwrapped against ours by the smallest delay seen."""
+        """The drive's 32-bit microsecond clock, unwrapped against ours by the smallest delay seen.
+        A smaller one learnt (the frames before it all read late, a busy host) is slewed in, half
+        a SYNC period per sample, not stepped: a step back of more than one period made a stamp
+        earlier than the one before it."""
         self._offsets.append(received - drive_ns)
-        t = drive_ns + min(self._offsets)
+        offset = min(self._offsets)
+        if self._drive_offset is not None:
+            offset = max(offset, self._drive_offset - int(self.sync_period_s * 5e8))
+        self._drive_offset = offset
+        t = drive_ns + offset
         while received - t > 2**31 * 1000:
             t += 2**32 * 1000
         return t
