@@ -244,6 +244,36 @@ def test_cancel_schedule(chamber):
         host_knows_the_truth(ris, backdoor)
 
 
+def test_a_window_of_schedules_latches_each_once_in_order_through_lost_frames_replies_and_busy(chamber):
+    """SCHEDULEs sent back to back, their replies read after: a frame lost on the way goes again
+    after the ones behind it, a lost ACK's frame is answered from the device's memory, a BUSY
+    one is sent again; each latches once, at its instant, and the driver knows the surface."""
+    endpoints, backdoor = chamber
+    with RisController(endpoints["ris"]) as ris:
+        ris.write_table(TABLES[0])
+        before, status = backdoor.call("latches")["count"], ris.status()
+        t0 = ris.time_us() + 1_500_000
+        bookings = [(t0 + 10_000 * m, {m: TABLES[1][m]}) for m in range(12)]
+        replies = []
+        for fault, window in (("corrupt", bookings[:4]), ("drop_replies", bookings[4:8]), ("busy", bookings[8:])):
+            backdoor.call(fault, n=2 if fault == "busy" else 3)
+            replies += ris.schedule_window(window)
+        assert all(isinstance(r, fp.Ack) for r in replies) and len({r.seq for r in replies}) == 12
+        deadline = time.monotonic() + 10
+        while len(backdoor.call("latches", since=before)["latches"]) < 12 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        ris.poll_events(0.1)
+        latches = backdoor.call("latches", since=before)["latches"]
+        assert [e["device_us"] for e in latches] == [t for t, _ in bookings], "each once, at its instant"
+        assert [e["seq"] for e in latches] == [r.seq for r in replies]
+        after = ris.status()
+        assert after.crc_errors + after.framing_errors > status.crc_errors + status.framing_errors, "a frame lost"
+        assert after.retransmits - status.retransmits == 3, "the lost ACKs' frames answered from memory"
+        assert after.naks - status.naks == 2, "BUSY twice"
+        host_knows_the_truth(ris, backdoor)
+        np.testing.assert_array_equal(ris.table[:12], TABLES[1][:12])
+
+
 def test_a_far_future_schedule_leaves_the_controller_answering(chamber):
     endpoints, backdoor = chamber
     with RisController(endpoints["ris"]) as ris:

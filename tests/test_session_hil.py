@@ -16,7 +16,6 @@ import pytest
 
 from emulator_process import emulator
 from rishw import config, logs
-from rishw.drivers.ris import RisNakError
 from rishw.emulators.backdoor import BackdoorClient
 from rishw.errors import ConfigError
 from rishw.interrupts import ESTOP, SIGNALS, signals_raise
@@ -368,20 +367,20 @@ def test_latched_reports_read_late_do_not_hold_the_bookings_back(chamber, tmp_pa
                 hold["from_ns"], hold["until"] = time.monotonic_ns(), time.monotonic() + hold_s
         return nothing if hold["until"] and time.monotonic() < hold["until"] else events
 
-    schedule, refused = inst.ris.schedule, []
+    schedule_window, refused = inst.ris.schedule_window, []
 
-    def full_once(t_us, rows):  # a device whose queue is still full (a latch of it ran late): next turn
+    def full_once(bookings):  # a device whose queue is still full (a latch of it ran late): next turn
         if hold["until"] is not None and not refused:
-            refused.append(t_us)
-            raise RisNakError("the queue of scheduled latches is full", fp.NakCode.QUEUE_FULL)
-        return schedule(t_us, rows)
+            refused.append(bookings)
+            return [fp.Nak(nak_type=fp.MsgType.SCHEDULE, code=fp.NakCode.QUEUE_FULL, seq=0) for _ in bookings]
+        return schedule_window(bookings)
 
-    inst.ris.read_events, inst.ris.schedule = late_reports, full_once
+    inst.ris.read_events, inst.ris.schedule_window = late_reports, full_once
     try:
         result = run(SessionSpec(name="t", plan="row-by-row", from_deg=-10.0, to_deg=plan.move.to_deg, speed_deg_s=5.0,
                                  clock_history_s=HISTORY_S), config.load(None), inst, tmp_path, plan=plan)
     finally:
-        del inst.ris.read_events, inst.ris.schedule
+        del inst.ris.read_events, inst.ris.schedule_window
     s = result.summary
     assert hold["until"] is not None and refused, "the reports were held, a booking refused"
     assert s["ended"] == "done" and s["steps_latched"] == steps
@@ -433,4 +432,39 @@ def test_device_timing_rejoins_the_plan_after_a_stall(chamber, tmp_path):
     assert overdue and all(stalled[0] < st["planned_ns"] < stalled[1] + 0.5e9 for st in overdue)
     assert s["late_steps"] == len(overdue) < 60, "the steps due while the port was held, and a few after"
     assert any(st["booked_with"] is not None for st in overdue), "booked together"
+    assert not backdoor.call("turntable")["moving"]
+
+
+def test_a_booking_refused_before_others_taken_books_every_pending_step_again(chamber, tmp_path):
+    """A window of bookings whose first the device refuses (TIME_PAST: here an instant sent in
+    the past) and whose next ones it takes: booked again further ahead, the refused step would
+    latch after them, out of the plan's order. Every pending step is cancelled and booked again."""
+    inst, backdoor = chamber
+    steps = 60
+    plan = toggling_plan(config.load(None).surface, steps, 0.01, 5.0, -10.0)
+    schedule_window, spoilt, calls = inst.ris.schedule_window, [], []
+
+    def one_in_the_past(bookings):
+        calls.append(len(bookings))
+        if len(calls) == 20:
+            time.sleep(0.1)  # the steps that enter the horizon meanwhile go in the next window together
+        elif len(calls) > 20 and not spoilt and len(bookings) >= 2:
+            spoilt.append(bookings[0])
+            bookings = [(inst.ris.time_us() - 1000, bookings[0][1])] + bookings[1:]
+        return schedule_window(bookings)
+
+    before = backdoor.call("latches")["count"]
+    inst.ris.schedule_window = one_in_the_past
+    try:
+        result = run(SessionSpec(name="t", plan="row-by-row", from_deg=-10.0, to_deg=plan.move.to_deg, speed_deg_s=5.0,
+                                 clock_history_s=HISTORY_S), config.load(None), inst, tmp_path, plan=plan)
+    finally:
+        del inst.ris.schedule_window
+    s = result.summary
+    assert spoilt and s["ended"] == "done" and s["steps_latched"] == steps
+    assert all(st["crc_ok"] for st in s["steps_detail"]), "each latch showed the plan's table after its step"
+    assert sum(st["reschedules"] for st in s["steps_detail"]) > 0, "booked again"
+    latches = [e for e in backdoor.call("latches", since=before)["latches"] if e["source"] == "schedule"]
+    assert [e["host_ns"] for e in latches] == sorted(e["host_ns"] for e in latches)
+    np.testing.assert_array_equal(np.array(backdoor.call("state")["true_table"]), plan.steps[-1].table)
     assert not backdoor.call("turntable")["moving"]

@@ -51,6 +51,7 @@ class RisController(RisLink):
         self.table: np.ndarray | None = None  # what the surface shows, as far as the host knows
         self._timed: dict[int, dict | None] = {}  # seq -> rows of a pending SCHEDULE (None: a LATCH_AT)
         self.sending_seq: int | None = None  # a timed latch on its way, its ACK not read
+        self.sending_seqs: list[int] = []  # a window of SCHEDULEs on its way, its replies not read
         self.clock_history = ClockHistory(CLOCK_WINDOW_S)  # TIME round trips, see sync_clock
         self.clock: ClockFit | None = None  # the latest fit of the device clock
 
@@ -207,9 +208,40 @@ class RisController(RisLink):
     def schedule(self, t_us: int, rows: dict[int, np.ndarray]) -> fp.Ack:
         """Queue rows to be latched when the device clock reaches t_us; the LATCHED report (with
         the ack's seq) applies them to `table`, so `table` says what the surface shows."""
+        return self._timed_request(*self._schedule_of(t_us, rows))
+
+    def _schedule_of(self, t_us: int, rows: dict) -> tuple[fp.Schedule, dict]:
         rows = {int(m): np.asarray(s, dtype=np.uint8).copy() for m, s in rows.items()}
         entries = tuple((m, fp.pack_row(s, self.info.bits)) for m, s in sorted(rows.items()))
-        return self._timed_request(fp.Schedule(t_us=int(t_us), rows=entries), rows)
+        return fp.Schedule(t_us=int(t_us), rows=entries), rows
+
+    def schedule_window(self, bookings: list[tuple[int, dict]]) -> list:
+        """Several SCHEDULEs (t_us, rows) in one window of the link (exchange_window): booking 200
+        steps a second one round trip each kept a step loop busy over half the time. Their replies
+        in order, ACK or NAK: a refused one is forgotten, the others stand (the caller orders what
+        follows a refusal). `sending_seqs` names them until the replies are read (a signal)."""
+        msgs = []
+        for t_us, rows in bookings:
+            msg, rows = self._schedule_of(t_us, rows)
+            msgs.append(replace(msg, seq=self.next_seq()))
+            self._timed[msgs[-1].seq] = rows
+        self.sending_seqs = [m.seq for m in msgs]  # left set if a signal cuts the window short
+        try:
+            replies = self.exchange_window([(fp.encode(m), m.seq) for m in msgs], "SCHEDULE")
+        except RisError:
+            for m in msgs:
+                self._timed.pop(m.seq, None)
+            self.sending_seqs, self.table = [], None  # they may have latched, or may yet: read it to know
+            raise
+        self.sending_seqs = []
+        out = [replies[m.seq] for m in msgs]
+        for m, reply in zip(msgs, out):
+            if not isinstance(reply, fp.Ack):
+                self._timed.pop(m.seq, None)
+            if not isinstance(reply, (fp.Ack, fp.Nak)):
+                raise RisError(f"RIS controller at {self.url} answered SCHEDULE with {type(reply).__name__}: "
+                               f"firmware and host disagree on the protocol")
+        return out
 
     def _timed_request(self, msg: fp.Message, rows: dict | None) -> fp.Ack:
         """A timed latch, known by its seq before it is sent: when its ACK is lost and the latch

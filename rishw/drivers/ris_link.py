@@ -28,6 +28,7 @@ from rishw.errors import RishwError
 log = structlog.get_logger("rishw.drivers.ris")
 
 POLL_S = 0.05  # longest single wait on the port, so a deadline is never overshot by more
+REMEMBERED = 16  # the device's memory of executed requests (PROTOCOL.md section 5): the most in one window
 
 
 class RisError(RishwError):
@@ -154,11 +155,11 @@ class RisLink:
         self._seq = (self._seq + 1) & 0xFFFF
         return self._seq
 
-    def timeout_for(self, frame: bytes) -> float:
-        """Frame out, the longest reply back, the device's processing, and margin for the OS."""
+    def timeout_for(self, frame: bytes, replies: int = 1) -> float:
+        """Frame out, the longest replies back, the device's processing, and margin for the OS."""
         if self._timeout_s is not None:
             return self._timeout_s
-        return 0.05 + (len(frame) + self.longest_reply) * 10 / self.baudrate * 2
+        return 0.05 + (len(frame) + replies * self.longest_reply) * 10 / self.baudrate * 2
 
     def request(self, msg: fp.Message, expect: type = fp.Ack):
         """Send msg (a fresh seq is assigned), return its reply of type `expect`."""
@@ -185,14 +186,53 @@ class RisLink:
                 if reply.code == fp.NakCode.BUSY and attempt < self.retries:
                     time.sleep(timeout)
                     continue
-                raise RisNakError(f"RIS controller at {self.url} refused {what}: {reply.meaning} "
-                                  f"(code 0x{reply.code:02x}, detail {reply.detail})", reply.code)
+                raise self.refused(what, reply)
             if not isinstance(reply, expect):
                 raise RisError(f"RIS controller at {self.url} answered {what} with {type(reply).__name__}, "
                                f"expected {expect.__name__}: firmware and host disagree on the protocol")
             return reply
         raise RisTimeoutError(f"RIS controller at {self.url}: no reply to {what} after {self.retries + 1} tries of "
                               f"{timeout * 1e3:.0f} ms; check power, the baud rate ({self.baudrate}) and the cable")
+
+    def exchange_window(self, frames: list[tuple[bytes, int]], what: str) -> dict:
+        """Several encoded frames written back to back (one write), then their replies read, each
+        matched by its seq (the device answers in the order the frames arrived): one round trip
+        for the window instead of one per frame. The frames unanswered within the window's timeout
+        go again, as the same bytes: the device answers a state-changing
+        request it executed from its memory of the last REMEMBERED, so a window holds no more.
+        BUSY is sent again, like a timeout. Returns {seq: reply}, NAKs included (the caller
+        decides: a refusal in the middle of a window is the caller's to order)."""
+        if not 0 < len(frames) <= REMEMBERED:
+            raise ValueError(f"a window of {len(frames)} frames: from 1 to {REMEMBERED}")
+        replies: dict = {}
+        todo = list(frames)
+        for attempt in range(self.retries + 1):
+            data = b"".join(frame for frame, _ in todo)
+            try:
+                if self.port is None:
+                    raise serial.SerialException("port closed")
+                self.port.write(data)
+                self._wait_replies({seq for _, seq in todo}, self.timeout_for(data, len(todo)), replies)
+            except (serial.SerialException, OSError) as exc:
+                self._reconnect(exc)
+                continue
+            busy = [seq for seq, r in replies.items() if isinstance(r, fp.Nak) and r.code == fp.NakCode.BUSY]
+            for seq in busy if attempt < self.retries else ():
+                del replies[seq]
+            todo = [(frame, seq) for frame, seq in todo if seq not in replies]
+            if not todo:
+                return replies
+            if busy:
+                time.sleep(self.timeout_for(data, len(todo)))
+            else:
+                self.log.warning("ris reply timeout, retransmitting", request=what, seqs=[q for _, q in todo],
+                                 attempt=attempt + 1)
+        raise RisTimeoutError(f"RIS controller at {self.url}: no reply to {what} after {self.retries + 1} tries; "
+                              f"check power, the baud rate ({self.baudrate}) and the cable")
+
+    def refused(self, what: str, reply: fp.Nak) -> RisNakError:
+        return RisNakError(f"RIS controller at {self.url} refused {what}: {reply.meaning} "
+                           f"(code 0x{reply.code:02x}, detail {reply.detail})", reply.code)
 
     def round_trip(self, frame: bytes, seq: int):
         """One try of an encoded frame: (host clock just before the write, the reply or None).
@@ -218,6 +258,19 @@ class RisLink:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return None
+            self._receive(remaining)
+
+    def _wait_replies(self, seqs: set, timeout: float, replies: dict) -> None:
+        """Into `replies` every reply to seqs that comes within timeout (until all have)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            for msg in self._inbox:
+                if msg.seq in seqs and msg.seq not in replies:
+                    replies[msg.seq] = msg
+            self._forget_answered()
+            remaining = deadline - time.monotonic()
+            if seqs <= replies.keys() or remaining <= 0:
+                return
             self._receive(remaining)
 
     def _forget_answered(self) -> None:

@@ -23,7 +23,7 @@ import structlog
 
 import firmware_protocol as fp
 from rishw import interrupts
-from rishw.drivers.ris import RisError, RisNakError
+from rishw.drivers.ris import RisError
 from rishw.session.angle_fit import AngleFit
 
 log = structlog.get_logger("rishw.session")
@@ -34,6 +34,7 @@ RESCHEDULE_US = 300.0  # a prediction that moved more than this rebooks what is 
 REBOOK_LEAD_S = MIN_LEAD_S + 0.01  # and a CANCEL_SCHEDULE's round trip (3.8 ms median at 115200 baud)
 SLOT_FREED_NS = 2_000_000  # a booking this far past its instant has left the device's queue, reported or not
 LOOP_S = 0.002
+WINDOW = 8  # bookings sent before their replies are read: a round trip for eight (PROTOCOL.md: up to 16)
 T0_SAMPLES = 50  # sync = "time": t0 fixed from a line through at least this many positions (0.5 s at 100 Hz)
 
 
@@ -131,26 +132,35 @@ class DeviceTimedSteps(TimedSteps):
         moved = [s for s in pending if not s.late and abs(s.planned_ns - s.scheduled_ns) > RESCHEDULE_US * 1e3]
         soonest = min((min(s.scheduled_ns, s.planned_ns) for s in pending), default=None)
         if moved and soonest - now > REBOOK_LEAD_S * 1e9:
-            with self.lock:
-                self.ris.cancel_schedule()
-                self.collect_locked()  # a latch reported just before the cancel stays latched
-            for s in pending:
-                if s.latched_us is None:
-                    s.seq, s.reschedules = None, s.reschedules + 1
+            self._cancel()
             log.info("steps rebooked: the predicted instants moved", steps=[s.index for s in pending],
                      by_us=round(max(abs(s.planned_ns - s.scheduled_ns) for s in moved) / 1e3, 1))
-            pending, self.last_booked_ns = [], 0
+            pending = []
         # the device's queue holds what is still to latch: a booking of several steps takes one
         # place, and one whose instant has passed none, though its LATCHED report is not read yet
         # (a loop busy booking reads none: up to 35 steps latched and unread in the 5 ms benchmark)
         slots = len({s.seq for s in pending if s.scheduled_ns > now - SLOT_FREED_NS})
         todo = [s for s in window if s.seq is None and s.latched_us is None]
         while todo and slots < queue_room:  # in order: a later step never goes before an earlier one
-            batch, rows = self._overdue(todo, slots)
-            todo = todo[len(batch):]
-            if not self._book_batch(batch, rows):
+            bookings = []
+            while todo and len(bookings) < min(WINDOW, queue_room - slots):
+                batch, rows = self._overdue(todo, slots + len(bookings))
+                todo = todo[len(batch):]
+                bookings.append((batch, rows))
+            if not self._book_window(bookings):
                 break
-            slots += 1
+            slots += len(bookings)
+
+    def _cancel(self) -> None:
+        """CANCEL_SCHEDULE: every step booked and not latched is to be booked again (also one
+        booked after a step not booked: a refusal)."""
+        with self.lock:
+            self.ris.cancel_schedule()
+            self.collect_locked()  # a latch reported just before the cancel stays latched
+        for s in self.steps[self.first:]:
+            if s.seq is not None and s.latched_us is None:
+                s.seq, s.reschedules = None, s.reschedules + 1
+        self.last_booked_ns = 0
 
     def _overdue(self, todo: list, queued: int) -> tuple[list, dict]:
         """The next booking: one step, or, when the bookings fell behind (a stall), every step that
@@ -170,45 +180,48 @@ class DeviceTimedSteps(TimedSteps):
                         late_ms=round((soonest - batch[0].planned_ns) / 1e6, 1), queued=queued)
         return batch, rows
 
-    def _book_batch(self, batch: list, rows: dict) -> bool:
-        """Whether it is booked: a device whose queue is still full takes it at the next turn."""
-        with self.lock:  # the instant is taken with the port held: waiting for it makes no step late
-            at_ns = max(batch[0].planned_ns, soonest_booking_ns(), self.last_booked_ns)
+    def _book_window(self, bookings: list, not_before_ns: int = 0) -> bool:
+        """Bookings (steps, rows) sent in one window, each for its instant or the soonest possible,
+        never before the one before it; whether all were taken. A device whose queue is still full
+        takes them at the next turn; one booked too late for it (TIME_PAST: a retransmission, a
+        stall) is booked again further ahead and counted late, never dropped. A refusal followed
+        by a booking taken would latch out of order: then every pending step is booked again."""
+        with self.lock:  # the instants are taken with the port held: waiting for it makes no step late
+            at_ns, last = [], max(self.last_booked_ns, soonest_booking_ns(), not_before_ns)
+            for batch, _ in bookings:
+                last = max(batch[0].planned_ns, last)
+                at_ns.append(last)
             try:
-                try:
-                    seq = self._schedule(at_ns, rows)
-                except RisNakError as exc:
-                    if exc.code != fp.NakCode.TIME_PAST:
-                        raise
-                    # the request reached the device after its instant (a retransmission, a stall):
-                    # booked again, further ahead, and counted late; never dropped
-                    at_ns = time.monotonic_ns() + int(3 * MIN_LEAD_S * 1e9)
-                    seq = self._schedule(at_ns, rows)
-                    log.warning("step booked too late for the device; booked again", step=batch[0].index)
-            except KeyboardInterrupt:  # a signal mid-request: it may reach the device and latch before the cancel
-                if self.ris.sending_seq is not None:
-                    self._booked(batch, self.ris.sending_seq, at_ns)
+                replies = self.ris.schedule_window([(round(self.ris.clock.device_us(t)), rows)
+                                                    for t, (_, rows) in zip(at_ns, bookings)])
+            except KeyboardInterrupt:  # a signal mid-window: its bookings may latch before the cancel
+                for (batch, _), t, seq in zip(bookings, at_ns, self.ris.sending_seqs):
+                    self._booked(batch, seq, t)
                 raise
-        if seq is None:
+        taken = [isinstance(r, fp.Ack) for r in replies]
+        for (batch, _), t, reply in zip(bookings, at_ns, replies):
+            if isinstance(reply, fp.Ack):
+                self._booked(batch, reply.seq, t)
+        if all(taken):
+            self.refused = 0
+            return True
+        first = taken.index(False)
+        reply, (batch, rows) = replies[first], bookings[first]
+        if any(taken[first:]):
+            log.warning("a booking refused before others taken: every pending step booked again",
+                        step=batch[0].index, refused=reply.meaning)
+            self._cancel()
             return False
-        self._booked(batch, seq, at_ns)
-        return True
-
-    def _schedule(self, at_ns: int, rows: dict) -> int | None:
-        """The booking's seq, or None if the device's queue is full: its latches run later than
-        the clock fit says (by over SLOT_FREED_NS), said once for each spell of refusals."""
-        try:
-            seq = self.ris.schedule(round(self.ris.clock.device_us(at_ns)), rows).seq
-        except RisNakError as exc:
-            if exc.code != fp.NakCode.QUEUE_FULL:
-                raise
+        if reply.code == fp.NakCode.QUEUE_FULL:
             if not self.refused:
                 log.warning("the device's queue of timed latches is full: booking again at the next turn; "
                             "is the clock fit off by more than 2 ms?")
             self.refused += 1
-            return None
-        self.refused = 0
-        return seq
+            return False
+        if reply.code != fp.NakCode.TIME_PAST or not_before_ns:
+            raise self.ris.refused("SCHEDULE", reply)
+        log.warning("step booked too late for the device; booked again", step=batch[0].index)
+        return self._book_window([(batch, rows)], time.monotonic_ns() + int(3 * MIN_LEAD_S * 1e9))
 
     def _booked(self, batch: list, seq: int, at_ns: int) -> None:
         self.last_booked_ns = at_ns  # the next booking is not for an earlier instant
