@@ -15,6 +15,7 @@ import time
 
 import pytest
 
+from rishw.drivers.port_write import write_bounded
 from rishw.errors import ConfigError
 from rishw.realtime import step_process
 from rishw.session.host_timing import step_cpus
@@ -157,10 +158,9 @@ def test_a_write_late_because_the_process_was_not_run_says_so_and_a_late_hand_ov
     assert not unexplained, unexplained
 
 
-def test_a_port_that_drains_nothing_ends_the_write_in_bounded_time(monkeypatch):
+def test_a_port_that_drains_nothing_ends_the_write_in_bounded_time():
     """A full output buffer that never empties (a port gone deaf) was waited on for ever, the
-    lock held: the write gives up after WRITE_TIMEOUT_S, and the process says so and ends."""
-    monkeypatch.setattr(step_process, "WRITE_TIMEOUT_S", 0.05)
+    lock held: the write gives up after its timeout and says why (the process then ends)."""
     read_end, full = os.pipe()
     os.set_blocking(full, False)
     try:
@@ -169,7 +169,7 @@ def test_a_port_that_drains_nothing_ends_the_write_in_bounded_time(monkeypatch):
     except BlockingIOError:
         pass
     t0 = time.monotonic()
-    assert step_process._write(full, frame(0)) is False
+    assert write_bounded(lambda: full, frame(0), 0.05, 0.05) == "the port took nothing for 0.05 s"
     assert time.monotonic() - t0 < 1.0
     os.close(read_end)
     os.close(full)

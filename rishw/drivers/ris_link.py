@@ -2,10 +2,11 @@
 
 A device path, a pty, `socket://host:port` (a serial-to-Ethernet bridge), `spy://...` for a
 traffic dump: the transport is pyserial's `serial_for_url`. Requests are stop-and-wait: one
-frame out, its reply back; on a timeout the very same frame (same sequence number) goes again,
-which the device answers from its cache if it had already acted, so a lost ACK never applies a
-row twice or skips one. A vanished port is reopened within reconnect_s. LATCHED reports, which
-come unasked, are kept in `events`.
+frame out, its reply back (or a window of them, `exchange_window`, their replies matched by
+seq); on a timeout the very same frame (same sequence number) goes again, which the device
+answers from its cache if it had already acted, so a lost ACK never applies a row twice or
+skips one. A vanished port is reopened within reconnect_s. LATCHED reports, which come
+unasked, are kept in `events`.
 """
 
 from __future__ import annotations

@@ -29,19 +29,13 @@ from serial import serialposix
 from serial.urlhandler import protocol_socket
 
 from rishw.drivers.bridge import send_at_once
+from rishw.drivers.port_write import ready, write_bounded
 
 log = structlog.get_logger("rishw.drivers.slcan")
 READ_SIZE = 65536
 WRITE_TIMEOUT_S = 0.25  # the port took no byte for this long: a stalled adapter. A busy 115200-baud
 #                        UART frees room for a frame every few ms; the drive's consumer (400 ms) is the backstop.
 FRAME_TIMEOUT_S = 1.0  # nor does a frame that goes out a byte at a time for this long
-
-
-def _ready(fd: int, event: int, timeout_s: float | None) -> bool:
-    """poll, not select: a descriptor numbered 1024 or more is valid here too."""
-    poller = select.poll()
-    poller.register(fd, event)
-    return bool(poller.poll(None if timeout_s is None else timeout_s * 1000))
 
 
 def open_bus(interface: str, channel: str, bitrate: int, **kwargs) -> can.BusABC:
@@ -80,24 +74,13 @@ class SlcanBus(slcanBus):
             return super()._write(string)
         # No lock, as in python-can: a frame is one os.write unless the port is all but full, and
         # a lock would make the SYNC thread (SCHED_FIFO) wait for a preempted SDO caller.
-        data = memoryview(string.encode() + self.LINE_TERMINATOR)
-        began = time.monotonic()
-        while data:
-            fd = self._port_fd()  # each time: a port closed meanwhile (its number reused) is not written
-            if fd is None:
-                raise can.CanOperationError("Could not write to serial device: the bus is shut down")
-            try:
-                data = data[os.write(fd, data):]
-                continue
-            except BlockingIOError:
-                pass
-            except OSError as exc:
-                raise can.CanOperationError(f"Could not write to serial device: {exc}") from exc
-            # refused: a port that takes nothing for WRITE_TIMEOUT_S, or a frame in dribbles for
-            # FRAME_TIMEOUT_S, is stalled; never a thread that merely woke late after a write
-            if time.monotonic() - began > FRAME_TIMEOUT_S or not _ready(fd, select.POLLOUT, WRITE_TIMEOUT_S):
-                raise can.CanOperationError(
-                    f"Could not write to serial device: the adapter took nothing for {WRITE_TIMEOUT_S} s")
+        try:
+            why = write_bounded(self._port_fd, string.encode() + self.LINE_TERMINATOR, WRITE_TIMEOUT_S,
+                                FRAME_TIMEOUT_S)
+        except OSError as exc:
+            raise can.CanOperationError(f"Could not write to serial device: {exc}") from exc
+        if why is not None:
+            raise can.CanOperationError(f"Could not write to serial device: {why}")
 
     def _read(self, timeout: float | None) -> str | None:
         """One reply or frame with its terminator (CR, or BEL for an error), as slcanBus returns it."""
@@ -113,7 +96,7 @@ class SlcanBus(slcanBus):
                 raise can.CanOperationError("Could not read from serial device: the bus is shut down")
             left = None if deadline is None else max(0.0, deadline - time.monotonic())
             try:
-                if not _ready(fd, select.POLLIN, left):
+                if not ready(fd, select.POLLIN, left):
                     return None
                 chunk = os.read(fd, READ_SIZE)
             except BlockingIOError:

@@ -46,6 +46,8 @@ import sys
 import time
 from dataclasses import dataclass
 
+from rishw.drivers.port_write import write_bounded
+
 SPIN_S = 0.001
 LOCK_AHEAD_NS = 30_000  # the claimer takes the lock this long before its write
 WARM_STOP_NS = 200_000  # and keeps the lock's path warm until this long before that (Shared.warm)
@@ -182,8 +184,9 @@ class StepWriter:
                 while time.monotonic_ns() < earlier.at_ns:
                     pass
                 write_ns = time.monotonic_ns()
-                if not _write(self.port_fd, earlier.frame):
-                    self.reply({"error": f"the RIS port took no byte of step {j} for {WRITE_TIMEOUT_S:g} s"})
+                why = write_bounded(lambda: self.port_fd, earlier.frame, WRITE_TIMEOUT_S, WRITE_TIMEOUT_S)
+                if why is not None:
+                    self.reply({"error": f"the RIS port took no byte of step {j}: {why}"})
                     raise SystemExit(2)
                 self.shared.next = j + 1
                 replies.append((j, earlier, write_ns, time.thread_time_ns()))  # CPU time after the write: off it
@@ -231,20 +234,6 @@ def run(port_fd: int, command_fd: int, reply_fd: int, shared_fd: int, cpu: int) 
                                              received_ns, old.mine if old else None)
         elif soonest is not None:
             writer.act(soonest, slept_steal_ns)
-
-
-def _write(port_fd: int, frame: bytes) -> bool:
-    """One write; a full output buffer (never, for one frame) takes more, for WRITE_TIMEOUT_S at
-    most (a port that drains nothing is gone: the process must not wait on it for ever)."""
-    deadline = time.monotonic() + WRITE_TIMEOUT_S
-    while frame:
-        try:
-            frame = frame[os.write(port_fd, frame):]
-        except BlockingIOError:
-            if time.monotonic() > deadline:
-                return False
-            select.select([], [port_fd], [], 0.01)
-    return True
 
 
 if __name__ == "__main__":
