@@ -432,13 +432,18 @@ def test_device_timing_rejoins_the_plan_after_a_stall(chamber, tmp_path):
     assert overdue and all(stalled[0] < st["planned_ns"] < stalled[1] + 0.5e9 for st in overdue)
     assert s["late_steps"] == len(overdue) < 60, "the steps due while the port was held, and a few after"
     assert any(st["booked_with"] is not None for st in overdue), "booked together"
+    booked_us = [st["scheduled_us"] for st in detail if st["booked_with"] in (None, st["index"])]
+    assert all(a < b for a, b in zip(booked_us, booked_us[1:])), "each booking later than the one before"
     assert not backdoor.call("turntable")["moving"]
 
 
-def test_a_booking_refused_before_others_taken_books_every_pending_step_again(chamber, tmp_path):
+@pytest.mark.parametrize("spoilt_bookings", ["first", "all"])
+def test_a_booking_refused_before_others_taken_books_every_pending_step_again(chamber, tmp_path, spoilt_bookings):
     """A window of bookings whose first the device refuses (TIME_PAST: here an instant sent in
     the past) and whose next ones it takes: booked again further ahead, the refused step would
-    latch after them, out of the plan's order. Every pending step is cancelled and booked again."""
+    latch after them, out of the plan's order. Every pending step is cancelled and booked again.
+    All refused: all booked again, together and in order (only the first was, and the others
+    went after the later steps)."""
     inst, backdoor = chamber
     steps = 60
     plan = toggling_plan(config.load(None).surface, steps, 0.01, 5.0, -10.0)
@@ -449,8 +454,9 @@ def test_a_booking_refused_before_others_taken_books_every_pending_step_again(ch
         if len(calls) == 20:
             time.sleep(0.1)  # the steps that enter the horizon meanwhile go in the next window together
         elif len(calls) > 20 and not spoilt and len(bookings) >= 2:
-            spoilt.append(bookings[0])
-            bookings = [(inst.ris.time_us() - 1000, bookings[0][1])] + bookings[1:]
+            n = 1 if spoilt_bookings == "first" else len(bookings)
+            spoilt.extend(bookings[:n])
+            bookings = [(inst.ris.time_us() - 1000, rows) for _, rows in bookings[:n]] + bookings[n:]
         return schedule_window(bookings)
 
     before = backdoor.call("latches")["count"]
@@ -463,8 +469,10 @@ def test_a_booking_refused_before_others_taken_books_every_pending_step_again(ch
     s = result.summary
     assert spoilt and s["ended"] == "done" and s["steps_latched"] == steps
     assert all(st["crc_ok"] for st in s["steps_detail"]), "each latch showed the plan's table after its step"
-    assert sum(st["reschedules"] for st in s["steps_detail"]) > 0, "booked again"
+    assert (sum(st["reschedules"] for st in s["steps_detail"]) > 0) == (spoilt_bookings == "first"), "cancelled"
     latches = [e for e in backdoor.call("latches", since=before)["latches"] if e["source"] == "schedule"]
     assert [e["host_ns"] for e in latches] == sorted(e["host_ns"] for e in latches)
+    assert [e["seq"] for e in latches] == sorted({st["seq"] for st in s["steps_detail"]},
+                                                 key=[st["seq"] for st in s["steps_detail"]].index), "in plan order"
     np.testing.assert_array_equal(np.array(backdoor.call("state")["true_table"]), plan.steps[-1].table)
     assert not backdoor.call("turntable")["moving"]

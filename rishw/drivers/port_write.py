@@ -22,10 +22,10 @@ def ready(fd: int, event: int, timeout_s: float | None) -> bool:
 def write_bounded(fd_of, data: bytes, stall_s: float, whole_s: float) -> str | None:
     """Write all of data to the descriptor fd_of() gives, asked before each try (a port closed
     meanwhile, its number reused, is not written; None: closed). None once written, else why
-    not: a port that takes no byte for stall_s, or the frame in dribbles for over whole_s, is
+    not: a port that takes no byte for stall_s, or not the whole frame within whole_s, is
     stalled (a thread that merely woke late after a write is not). OSError other than a full
     buffer is raised."""
-    data = memoryview(data)
+    data, size = memoryview(data), len(data)
     began = time.monotonic()
     while data:
         fd = fd_of()
@@ -36,6 +36,9 @@ def write_bounded(fd_of, data: bytes, stall_s: float, whole_s: float) -> str | N
             continue
         except BlockingIOError:
             pass
-        if time.monotonic() - began > whole_s or not ready(fd, select.POLLOUT, stall_s):
-            return f"the port took nothing for {stall_s:g} s"
+        left = whole_s - (time.monotonic() - began)
+        if left <= 0 or not ready(fd, select.POLLOUT, min(stall_s, left)):
+            if left > stall_s or len(data) == size:
+                return f"the port took nothing for {min(stall_s, whole_s):g} s"
+            return f"the port took the frame a byte at a time, not whole within {whole_s:g} s"
     return None

@@ -219,19 +219,20 @@ class RisController(RisLink):
         """Several SCHEDULEs (t_us, rows) in one window of the link (exchange_window): booking 200
         steps a second one round trip each kept a step loop busy over half the time. Their replies
         in order, ACK or NAK: a refused one is forgotten, the others stand (the caller orders what
-        follows a refusal). `sending_seqs` names them until the replies are read (a signal)."""
-        msgs = []
+        follows a refusal). `sending_seqs` names them until the replies are read, and after an
+        error or a signal cut the window short (they may latch)."""
+        self.sending_seqs, msgs = [], []
         for t_us, rows in bookings:
             msg, rows = self._schedule_of(t_us, rows)
             msgs.append(replace(msg, seq=self.next_seq()))
             self._timed[msgs[-1].seq] = rows
-        self.sending_seqs = [m.seq for m in msgs]  # left set if a signal cuts the window short
+        self.sending_seqs = [m.seq for m in msgs]  # left set if a signal or an error cuts the window short
         try:
             replies = self.exchange_window([(fp.encode(m), m.seq) for m in msgs], "SCHEDULE")
         except RisError:
             for m in msgs:
                 self._timed.pop(m.seq, None)
-            self.sending_seqs, self.table = [], None  # they may have latched, or may yet: read it to know
+            self.table = None  # they may have latched, or may yet: read it to know
             raise
         self.sending_seqs = []
         out = [replies[m.seq] for m in msgs]
@@ -242,6 +243,10 @@ class RisController(RisLink):
                 raise RisError(f"RIS controller at {self.url} answered SCHEDULE with {type(reply).__name__}: "
                                f"firmware and host disagree on the protocol")
         return out
+
+    def schedule_wire_s(self, rows: dict) -> float:
+        """A SCHEDULE of these rows on the wire: in a window, the lead the frames after it need."""
+        return len(fp.encode(self._schedule_of(0, rows)[0])) * 10 / self.baudrate
 
     def _timed_request(self, msg: fp.Message, rows: dict | None) -> fp.Ack:
         """A timed latch, known by its seq before it is sent: when its ACK is lost and the latch

@@ -158,9 +158,10 @@ class RisLink:
 
     def timeout_for(self, frame: bytes, replies: int = 1) -> float:
         """Frame out, the longest replies back, the device's processing, and margin for the OS."""
-        if self._timeout_s is not None:
-            return self._timeout_s
-        return 0.05 + (len(frame) + replies * self.longest_reply) * 10 / self.baudrate * 2
+        wire_s = (len(frame) + replies * self.longest_reply) * 10 / self.baudrate * 2
+        if self._timeout_s is not None:  # as given for one request; a window's wire time added
+            return self._timeout_s + (wire_s if replies > 1 else 0.0)
+        return 0.05 + wire_s
 
     def request(self, msg: fp.Message, expect: type = fp.Ack):
         """Send msg (a fresh seq is assigned), return its reply of type `expect`."""

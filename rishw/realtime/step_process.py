@@ -186,7 +186,7 @@ class StepWriter:
                 write_ns = time.monotonic_ns()
                 why = write_bounded(lambda: self.port_fd, earlier.frame, WRITE_TIMEOUT_S, WRITE_TIMEOUT_S)
                 if why is not None:
-                    self.reply({"error": f"the RIS port took no byte of step {j}: {why}"})
+                    self.reply({"error": f"step {j} not written to the RIS port: {why}"})
                     raise SystemExit(2)
                 self.shared.next = j + 1
                 replies.append((j, earlier, write_ns, time.thread_time_ns()))  # CPU time after the write: off it

@@ -35,6 +35,7 @@ REBOOK_LEAD_S = MIN_LEAD_S + 0.01  # and a CANCEL_SCHEDULE's round trip (3.8 ms 
 SLOT_FREED_NS = 2_000_000  # a booking this far past its instant has left the device's queue, reported or not
 LOOP_S = 0.002
 WINDOW = 8  # bookings sent before their replies are read: a round trip for eight (PROTOCOL.md: up to 16)
+BOOKING_GAP_NS = 2_000  # between two bookings' instants at least: never one device microsecond for two
 T0_SAMPLES = 50  # sync = "time": t0 fixed from a line through at least this many positions (0.5 s at 100 Hz)
 
 
@@ -182,19 +183,22 @@ class DeviceTimedSteps(TimedSteps):
 
     def _book_window(self, bookings: list, not_before_ns: int = 0) -> bool:
         """Bookings (steps, rows) sent in one window, each for its instant or the soonest possible,
-        never before the one before it; whether all were taken. A device whose queue is still full
-        takes them at the next turn; one booked too late for it (TIME_PAST: a retransmission, a
-        stall) is booked again further ahead and counted late, never dropped. A refusal followed
-        by a booking taken would latch out of order: then every pending step is booked again."""
+        and later than the one before it (the device orders equal instants by arrival, and in a
+        window a frame lost on the way arrives after the ones behind it); whether all were taken.
+        A device whose queue is still full takes them at the next turn; ones booked too late for
+        it (TIME_PAST: a retransmission, a stall) are booked again further ahead and counted late,
+        never dropped. A refusal followed by a booking taken would latch out of order: then every
+        pending step is booked again."""
         with self.lock:  # the instants are taken with the port held: waiting for it makes no step late
-            at_ns, last = [], max(self.last_booked_ns, soonest_booking_ns(), not_before_ns)
-            for batch, _ in bookings:
-                last = max(batch[0].planned_ns, last)
+            floor, last, at_ns = max(soonest_booking_ns(), not_before_ns), self.last_booked_ns, []
+            for batch, rows in bookings:
+                floor += int(self.ris.schedule_wire_s(rows) * 1e9)  # behind the frames before it on the wire
+                last = max(batch[0].planned_ns, floor, last + BOOKING_GAP_NS if last else 0)
                 at_ns.append(last)
             try:
                 replies = self.ris.schedule_window([(round(self.ris.clock.device_us(t)), rows)
                                                     for t, (_, rows) in zip(at_ns, bookings)])
-            except KeyboardInterrupt:  # a signal mid-window: its bookings may latch before the cancel
+            except (KeyboardInterrupt, RisError):  # cut short: its bookings may latch before the cancel
                 for (batch, _), t, seq in zip(bookings, at_ns, self.ris.sending_seqs):
                     self._booked(batch, seq, t)
                 raise
@@ -206,7 +210,7 @@ class DeviceTimedSteps(TimedSteps):
             self.refused = 0
             return True
         first = taken.index(False)
-        reply, (batch, rows) = replies[first], bookings[first]
+        reply, batch = replies[first], bookings[first][0]
         if any(taken[first:]):
             log.warning("a booking refused before others taken: every pending step booked again",
                         step=batch[0].index, refused=reply.meaning)
@@ -220,8 +224,8 @@ class DeviceTimedSteps(TimedSteps):
             return False
         if reply.code != fp.NakCode.TIME_PAST or not_before_ns:
             raise self.ris.refused("SCHEDULE", reply)
-        log.warning("step booked too late for the device; booked again", step=batch[0].index)
-        return self._book_window([(batch, rows)], time.monotonic_ns() + int(3 * MIN_LEAD_S * 1e9))
+        log.warning("steps booked too late for the device; booked again", steps=[b[0].index for b, _ in bookings[first:]])
+        return self._book_window(bookings[first:], time.monotonic_ns() + int(3 * MIN_LEAD_S * 1e9))
 
     def _booked(self, batch: list, seq: int, at_ns: int) -> None:
         self.last_booked_ns = at_ns  # the next booking is not for an earlier instant
