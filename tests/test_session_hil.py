@@ -21,7 +21,7 @@ from rishw.errors import ConfigError
 from rishw.interrupts import ESTOP, SIGNALS, signals_raise
 from rishw.session import SessionSpec, connect, emulated_sections, run, sections_from_endpoints
 from rishw.session.analysis import samples_from_readings
-from rishw.session.device_timing import HORIZON_S
+from rishw.session.device_timing import HORIZON_S, WINDOW
 from rishw.store import read_run
 from toggling_plan import toggling_plan
 
@@ -452,7 +452,7 @@ def test_a_booking_refused_before_others_taken_books_every_pending_step_again(ch
     def one_in_the_past(bookings):
         calls.append(len(bookings))
         if len(calls) == 20:
-            time.sleep(0.1)  # the steps that enter the horizon meanwhile go in the next window together
+            time.sleep(0.2)  # the steps that enter the horizon meanwhile go in the next windows, one full
         elif len(calls) > 20 and not spoilt and len(bookings) >= 2:
             n = 1 if spoilt_bookings == "first" else len(bookings)
             spoilt.extend(bookings[:n])
@@ -467,7 +467,9 @@ def test_a_booking_refused_before_others_taken_books_every_pending_step_again(ch
     finally:
         del inst.ris.schedule_window
     s = result.summary
-    assert spoilt and s["ended"] == "done" and s["steps_latched"] == steps
+    # all refused: a full window, so steps after it were booked in the same turn (and would go first)
+    assert len(spoilt) == (1 if spoilt_bookings == "first" else WINDOW)
+    assert s["ended"] == "done" and s["steps_latched"] == steps
     assert all(st["crc_ok"] for st in s["steps_detail"]), "each latch showed the plan's table after its step"
     assert (sum(st["reschedules"] for st in s["steps_detail"]) > 0) == (spoilt_bookings == "first"), "cancelled"
     latches = [e for e in backdoor.call("latches", since=before)["latches"] if e["source"] == "schedule"]

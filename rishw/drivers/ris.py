@@ -51,7 +51,7 @@ class RisController(RisLink):
         self.table: np.ndarray | None = None  # what the surface shows, as far as the host knows
         self._timed: dict[int, dict | None] = {}  # seq -> rows of a pending SCHEDULE (None: a LATCH_AT)
         self.sending_seq: int | None = None  # a timed latch on its way, its ACK not read
-        self.sending_seqs: list[int] = []  # a window of SCHEDULEs on its way, its replies not read
+        self.window: list[int | None] = []  # the last window of SCHEDULEs: seqs, None where refused
         self.clock_history = ClockHistory(CLOCK_WINDOW_S)  # TIME round trips, see sync_clock
         self.clock: ClockFit | None = None  # the latest fit of the device clock
 
@@ -219,22 +219,24 @@ class RisController(RisLink):
         """Several SCHEDULEs (t_us, rows) in one window of the link (exchange_window): booking 200
         steps a second one round trip each kept a step loop busy over half the time. Their replies
         in order, ACK or NAK: a refused one is forgotten, the others stand (the caller orders what
-        follows a refusal). `sending_seqs` names them until the replies are read, and after an
-        error or a signal cut the window short (they may latch)."""
-        self.sending_seqs, msgs = [], []
+        follows a refusal). `window` holds their seqs in order, None where refused: what may
+        latch, also when an error or a signal cut the window short."""
+        self.window, msgs = [], []
         for t_us, rows in bookings:
             msg, rows = self._schedule_of(t_us, rows)
             msgs.append(replace(msg, seq=self.next_seq()))
             self._timed[msgs[-1].seq] = rows
-        self.sending_seqs = [m.seq for m in msgs]  # left set if a signal or an error cuts the window short
+            self.window.append(msgs[-1].seq)
+        replies: dict = {}
         try:
-            replies = self.exchange_window([(fp.encode(m), m.seq) for m in msgs], "SCHEDULE")
+            self.exchange_window([(fp.encode(m), m.seq) for m in msgs], "SCHEDULE", replies)
         except RisError:
             for m in msgs:
                 self._timed.pop(m.seq, None)
             self.table = None  # they may have latched, or may yet: read it to know
             raise
-        self.sending_seqs = []
+        finally:
+            self.window = [None if isinstance(replies.get(q), fp.Nak) else q for q in self.window]
         out = [replies[m.seq] for m in msgs]
         for m, reply in zip(msgs, out):
             if not isinstance(reply, fp.Ack):

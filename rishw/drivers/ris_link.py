@@ -196,17 +196,18 @@ class RisLink:
         raise RisTimeoutError(f"RIS controller at {self.url}: no reply to {what} after {self.retries + 1} tries of "
                               f"{timeout * 1e3:.0f} ms; check power, the baud rate ({self.baudrate}) and the cable")
 
-    def exchange_window(self, frames: list[tuple[bytes, int]], what: str) -> dict:
+    def exchange_window(self, frames: list[tuple[bytes, int]], what: str, replies: dict | None = None) -> dict:
         """Several encoded frames written back to back (one write), then their replies read, each
         matched by its seq (the device answers in the order the frames arrived): one round trip
         for the window instead of one per frame. The frames unanswered within the window's timeout
         go again, as the same bytes: the device answers a state-changing
         request it executed from its memory of the last REMEMBERED, so a window holds no more.
         BUSY is sent again, like a timeout. Returns {seq: reply}, NAKs included (the caller
-        decides: a refusal in the middle of a window is the caller's to order)."""
+        decides: a refusal in the middle of a window is the caller's to order); into `replies`
+        if given, which then holds what came also when the window is cut short."""
         if not 0 < len(frames) <= REMEMBERED:
             raise ValueError(f"a window of {len(frames)} frames: from 1 to {REMEMBERED}")
-        replies: dict = {}
+        replies = {} if replies is None else replies
         todo = list(frames)
         for attempt in range(self.retries + 1):
             data = b"".join(frame for frame, _ in todo)

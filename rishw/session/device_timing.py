@@ -192,20 +192,22 @@ class DeviceTimedSteps(TimedSteps):
         with self.lock:  # the instants are taken with the port held: waiting for it makes no step late
             floor, last, at_ns = max(soonest_booking_ns(), not_before_ns), self.last_booked_ns, []
             for batch, rows in bookings:
-                floor += int(self.ris.schedule_wire_s(rows) * 1e9)  # behind the frames before it on the wire
                 last = max(batch[0].planned_ns, floor, last + BOOKING_GAP_NS if last else 0)
                 at_ns.append(last)
+                floor += int(self.ris.schedule_wire_s(rows) * 1e9)  # the frames after it wait for it on the wire
+            requests = [(round(self.ris.clock.device_us(t)), rows) for t, (_, rows) in zip(at_ns, bookings)]
             try:
-                replies = self.ris.schedule_window([(round(self.ris.clock.device_us(t)), rows)
-                                                    for t, (_, rows) in zip(at_ns, bookings)])
-            except (KeyboardInterrupt, RisError):  # cut short: its bookings may latch before the cancel
-                for (batch, _), t, seq in zip(bookings, at_ns, self.ris.sending_seqs):
-                    self._booked(batch, seq, t)
+                replies = self.ris.schedule_window(requests)
+                with interrupts.held():  # what the device took is recorded before a signal raises
+                    for (batch, _), t, reply in zip(bookings, at_ns, replies):
+                        if isinstance(reply, fp.Ack):
+                            self._booked(batch, reply.seq, t)
+            except (KeyboardInterrupt, RisError):  # cut short: what may latch before the cancel is recorded
+                for (batch, _), t, seq in zip(bookings, at_ns, self.ris.window):
+                    if seq is not None:
+                        self._booked(batch, seq, t)
                 raise
         taken = [isinstance(r, fp.Ack) for r in replies]
-        for (batch, _), t, reply in zip(bookings, at_ns, replies):
-            if isinstance(reply, fp.Ack):
-                self._booked(batch, reply.seq, t)
         if all(taken):
             self.refused = 0
             return True
