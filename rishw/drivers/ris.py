@@ -50,7 +50,6 @@ class RisController(RisLink):
         self.info: RisInfo | None = None
         self.table: np.ndarray | None = None  # what the surface shows, as far as the host knows
         self._timed: dict[int, dict | None] = {}  # seq -> rows of a pending SCHEDULE (None: a LATCH_AT)
-        self.sending_seq: int | None = None  # a timed latch on its way, its ACK not read
         self.window: list[int | None] = []  # the last window of SCHEDULEs: seqs, None where refused
         self.clock_history = ClockHistory(CLOCK_WINDOW_S)  # TIME round trips, see sync_clock
         self.clock: ClockFit | None = None  # the latest fit of the device clock
@@ -254,17 +253,15 @@ class RisController(RisLink):
         """A timed latch, known by its seq before it is sent: when its ACK is lost and the latch
         is due sooner than the retransmission, its LATCHED report comes first (and was dropped
         as unknown). Refused, it is forgotten; unanswered, what the surface shows is unknown."""
-        seq = self.sending_seq = self.next_seq()  # left set if a signal cuts the request short
+        seq = self.next_seq()
         self._timed[seq] = rows
         try:
             ack = self.exchange(fp.encode(replace(msg, seq=seq)), seq, fp.Ack, msg.TYPE.name)
         except RisError as exc:
             self._timed.pop(seq, None)
-            self.sending_seq = None
             if not isinstance(exc, RisNakError):
                 self.table = None  # it may have latched, or may yet: read it to know
             raise
-        self.sending_seq = None
         return ack
 
     def cancel_schedule(self) -> fp.Ack:
