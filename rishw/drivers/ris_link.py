@@ -170,31 +170,15 @@ class RisLink:
         return self.exchange(fp.encode(msg), seq, expect, msg.TYPE.name)
 
     def exchange(self, frame: bytes, seq: int, expect: type, what: str):
-        """Write an encoded frame, wait for the reply with its seq; retransmit the same frame on a timeout."""
-        timeout = self.timeout_for(frame)
-        for attempt in range(self.retries + 1):
-            try:
-                if self.port is None:
-                    raise serial.SerialException("port closed")
-                self.port.write(frame)
-                reply = self._wait_reply(seq, timeout)
-            except (serial.SerialException, OSError) as exc:
-                self._reconnect(exc)
-                continue
-            if reply is None:
-                self.log.warning("ris reply timeout, retransmitting", request=what, seq=seq, attempt=attempt + 1)
-                continue
-            if isinstance(reply, fp.Nak):
-                if reply.code == fp.NakCode.BUSY and attempt < self.retries:
-                    time.sleep(timeout)
-                    continue
-                raise self.refused(what, reply)
-            if not isinstance(reply, expect):
-                raise RisError(f"RIS controller at {self.url} answered {what} with {type(reply).__name__}, "
-                               f"expected {expect.__name__}: firmware and host disagree on the protocol")
-            return reply
-        raise RisTimeoutError(f"RIS controller at {self.url}: no reply to {what} after {self.retries + 1} tries of "
-                              f"{timeout * 1e3:.0f} ms; check power, the baud rate ({self.baudrate}) and the cable")
+        """Write an encoded frame, wait for the reply with its seq; retransmit the same frame on a
+        timeout (a window of one)."""
+        reply = self.exchange_window([(frame, seq)], what)[seq]
+        if isinstance(reply, fp.Nak):
+            raise self.refused(what, reply)
+        if not isinstance(reply, expect):
+            raise RisError(f"RIS controller at {self.url} answered {what} with {type(reply).__name__}, "
+                           f"expected {expect.__name__}: firmware and host disagree on the protocol")
+        return reply
 
     def exchange_window(self, frames: list[tuple[bytes, int]], what: str, replies: dict | None = None) -> dict:
         """Several encoded frames written back to back (one write), then their replies read, each
@@ -230,8 +214,9 @@ class RisLink:
             else:
                 self.log.warning("ris reply timeout, retransmitting", request=what, seqs=[q for _, q in todo],
                                  attempt=attempt + 1)
-        raise RisTimeoutError(f"RIS controller at {self.url}: no reply to {what} after {self.retries + 1} tries; "
-                              f"check power, the baud rate ({self.baudrate}) and the cable")
+        raise RisTimeoutError(f"RIS controller at {self.url}: no reply to {what} after {self.retries + 1} tries of "
+                              f"{self.timeout_for(data, len(todo)) * 1e3:.0f} ms; check power, the baud rate "
+                              f"({self.baudrate}) and the cable")
 
     def refused(self, what: str, reply: fp.Nak) -> RisNakError:
         return RisNakError(f"RIS controller at {self.url} refused {what}: {reply.meaning} "
@@ -251,17 +236,9 @@ class RisLink:
             return written, None
 
     def _wait_reply(self, seq: int, timeout: float):
-        deadline = time.monotonic() + timeout
-        while True:
-            for msg in self._inbox:
-                if msg.seq == seq:
-                    self._forget_answered()
-                    return msg
-            self._forget_answered()
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return None
-            self._receive(remaining)
+        replies: dict = {}
+        self._wait_replies({seq}, timeout, replies)
+        return replies.get(seq)
 
     def _wait_replies(self, seqs: set, timeout: float, replies: dict) -> None:
         """Into `replies` every reply to seqs that comes within timeout (until all have)."""
