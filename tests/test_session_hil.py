@@ -471,7 +471,12 @@ def test_a_booking_refused_before_others_taken_books_every_pending_step_again(ch
     assert len(spoilt) == (1 if spoilt_bookings == "first" else WINDOW)
     assert s["ended"] == "done" and s["steps_latched"] == steps
     assert all(st["crc_ok"] for st in s["steps_detail"]), "each latch showed the plan's table after its step"
-    assert (sum(st["reschedules"] for st in s["steps_detail"]) > 0) == (spoilt_bookings == "first"), "cancelled"
+    # cancelled for the refusal in the first case only (a rebooking for a moved prediction, at
+    # the run's start, may come in either: the log says which)
+    events = [e.get("event", "") for e in read_run(result.path)["streams"]["events"]]
+    assert any(e.startswith("a booking refused before others taken") for e in events) == (spoilt_bookings == "first")
+    assert any(e.startswith("steps booked too late for the device") for e in events) == (spoilt_bookings == "all")
+    assert (sum(st["reschedules"] for st in s["steps_detail"]) > 0) or spoilt_bookings == "all", "cancelled"
     latches = [e for e in backdoor.call("latches", since=before)["latches"] if e["source"] == "schedule"]
     assert [e["host_ns"] for e in latches] == sorted(e["host_ns"] for e in latches)
     assert [e["seq"] for e in latches] == sorted({st["seq"] for st in s["steps_detail"]},
