@@ -25,8 +25,9 @@ from rishw.session.device_timing import HORIZON_S, WINDOW
 from rishw.store import read_run
 from toggling_plan import toggling_plan
 
-ANGLE_MEDIAN_DEG = 0.02  # 2 ms at the run's 10 deg/s (see the row-by-row test)
-ANGLE_MAX_DEG = 0.08  # 8 ms: the emulated drive's worst sampling lag seen (the row-by-row test)
+LATCH_P99_US = 50.0  # issue 11's targets for device timing, against the emulator's true latch and angle
+ANGLE_P99_DEG = 0.01
+ANGLE_MEDIAN_DEG = 0.02  # 2 ms at the run's 10 deg/s: host timing, and time-synchronised steps (a speed off)
 HISTORY_S = 20.0  # the default: waited for once, the clock keeper runs on for the module's runs
 
 
@@ -58,20 +59,17 @@ def test_row_by_row_device_timed_against_the_truth(chamber, tmp_path):
     # latch error: the true latch against the instant the session booked
     booked_ns = np.array([st["scheduled_ns"] for st in steps])
     latch_error_us = np.abs(true_ns - booked_ns) / 1e3
-    # the clock fit's error: targets p99 50 us and 10 mdeg, met in most runs; the test keeps a
-    # margin so an unlucky run of a busy emulator does not fail the suite (docs/session.md)
-    assert np.median(latch_error_us) <= 100 and np.percentile(latch_error_us, 99) <= 150, latch_error_us
+    # the clock fit's error, against the target (p99 50 us): 1-10 us max in 14 runs of this test,
+    # 8 of them beside two CPU hogs (2026-12-25, docs/session.md)
+    assert np.percentile(latch_error_us, 99) <= LATCH_P99_US, latch_error_us
     # and the session's own record of each latch (LATCHED, through the clock fit) against the true one
     reported_us = np.abs(np.array([st["latched_ns"] for st in steps]) - true_ns) / 1e3
-    assert np.percentile(reported_us, 99) <= 150, reported_us
+    assert np.percentile(reported_us, 99) <= LATCH_P99_US, reported_us
     # angle error: the true turntable angle at the true latch against theta_k
     true_angle = np.array(backdoor.call("angles", times_ns=true_ns.tolist())["angles_deg"])
     angle_error = np.abs(true_angle - np.array([st["angle_deg"] for st in steps]))
-    # the target, p99 10 mdeg, is the benchmark's (met there, also under two CPU hogs). Here the
-    # emulator's own sampling is the limit: its drive's sampling instants lie 0.1 ms (median) and
-    # up to 3-8 ms (max over 800 SYNCs, idle) after the host sent the SYNC (measured 2026-12-17;
-    # cause not found, docs/session.md), so the worst of 16 steps is allowed 8 ms at 10 deg/s
-    assert np.median(angle_error) <= ANGLE_MEDIAN_DEG and np.max(angle_error) <= ANGLE_MAX_DEG, angle_error
+    # against the target (p99 10 mdeg, 1 ms at 10 deg/s): 1.1-1.8 mdeg max in the same 14 runs
+    assert np.percentile(angle_error, 99) <= ANGLE_P99_DEG, angle_error
     # the surface holds the final table, the table stands still, the run is complete on disk
     state = backdoor.call("state")
     assert state["queue_len"] == 0
@@ -123,7 +121,7 @@ def test_a_prediction_that_moves_rebooks_what_is_pending(chamber, tmp_path):
     assert any(e.get("event") == "steps rebooked: the predicted instants moved" for e in events)
     true_ns = np.array([e["host_ns"] for e in latches])
     latch_error_us = np.abs(true_ns - np.array([st["scheduled_ns"] for st in steps])) / 1e3
-    assert np.percentile(latch_error_us, 99) <= 150, latch_error_us  # at the last booking, not the first
+    assert np.percentile(latch_error_us, 99) <= LATCH_P99_US, latch_error_us  # at the last booking, not the first
     true_angle = np.array(backdoor.call("angles", times_ns=true_ns.tolist())["angles_deg"])
     angle_error = np.abs(true_angle - np.array([st["angle_deg"] for st in steps]))
     # past 6 deg (0.2 s after the drag's start): 0.1-3.6 mdeg, the angle fit restarted at the
@@ -173,7 +171,7 @@ def test_time_synchronised_steps_keep_the_plans_intervals_from_one_origin(chambe
     true_ns = np.array([e["host_ns"] for e in latches])
     origin_ns = true_ns - np.array([st["plan_t_s"] for st in steps]) * 1e9  # t0 as each true latch implies it
     spread_us = np.abs(origin_ns - np.median(origin_ns)) / 1e3
-    assert np.percentile(spread_us, 99) <= 150, spread_us  # the latch error's margin (the test above)
+    assert np.percentile(spread_us, 99) <= 2 * LATCH_P99_US, spread_us  # two latch errors: one in the median
     assert len({st["planned_ns"] - round(st["plan_t_s"] * 1e9) for st in steps}) <= 2, "one origin (ns rounding)"
     true_angle = np.array(chamber[1].call("angles", times_ns=true_ns.tolist())["angles_deg"])
     assert np.median(np.abs(true_angle - [st["angle_deg"] for st in steps])) <= ANGLE_MEDIAN_DEG
