@@ -367,10 +367,11 @@ def test_latched_reports_read_late_do_not_hold_the_bookings_back(chamber, tmp_pa
 
     schedule_window, refused = inst.ris.schedule_window, []
 
-    def full_once(bookings):  # a device whose queue is still full (a latch of it ran late): next turn
+    def full_once(bookings):  # the device refuses a window, its queue full (a latch of it ran late): next turn
         if hold["until"] is not None and not refused:
-            refused.append(bookings)
-            return [fp.Nak(nak_type=fp.MsgType.SCHEDULE, code=fp.NakCode.QUEUE_FULL, seq=0) for _ in bookings]
+            backdoor.call("queue_full", n=len(bookings))
+            refused.extend(schedule_window(bookings))
+            return refused
         return schedule_window(bookings)
 
     inst.ris.read_events, inst.ris.schedule_window = late_reports, full_once
@@ -381,6 +382,9 @@ def test_latched_reports_read_late_do_not_hold_the_bookings_back(chamber, tmp_pa
         del inst.ris.read_events, inst.ris.schedule_window
     s = result.summary
     assert hold["until"] is not None and refused, "the reports were held, a booking refused"
+    assert all(isinstance(r, fp.Nak) and r.code == fp.NakCode.QUEUE_FULL for r in refused), refused
+    events = [e.get("event", "") for e in read_run(result.path)["streams"]["events"]]
+    assert any(e.startswith("the device's queue of timed latches is full") for e in events)
     assert s["ended"] == "done" and s["steps_latched"] == steps
     held_ns = (hold["from_ns"], hold["from_ns"] + (hold_s + HORIZON_S) * 1e9)  # and what was booked after it
     late = [st["index"] for st in s["steps_detail"] if st["late"] and held_ns[0] <= st["planned_ns"] <= held_ns[1]]

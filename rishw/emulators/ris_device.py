@@ -45,6 +45,7 @@ class RisDevice:
         self.capabilities = capabilities  # a smaller controller's: what it lacks is refused (PROTOCOL.md 3)
         self.reset_cause = fp.RESET_POWER_ON
         self.busy = 0  # the next requests answered BUSY (a fault through the backdoor)
+        self.queue_full = 0  # the next SCHEDULEs refused QUEUE_FULL (the backdoor: a queue fuller than the host thinks)
         self._power_on(clock.epoch_ns, fp.RESET_POWER_ON)
 
     # ------------------------------------------------------------------ state
@@ -205,7 +206,8 @@ class RisDevice:
                 return [rows]
             if msg.t_us <= now_us:
                 return [self._nak(msg.TYPE, fp.NakCode.TIME_PAST, msg.seq)]
-            if len(self.queue) >= self.queue_depth:
+            if len(self.queue) >= self.queue_depth or self.queue_full:
+                self.queue_full = max(0, self.queue_full - 1)
                 return [self._nak(msg.TYPE, fp.NakCode.QUEUE_FULL, msg.seq)]
             bisect.insort(self.queue, Scheduled(msg.t_us, self._next_order(), msg.seq, rows))
             return [self._ack(msg, now_us)]
