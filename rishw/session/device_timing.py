@@ -143,11 +143,13 @@ class DeviceTimedSteps(TimedSteps):
         slots = len({s.seq for s in pending if s.scheduled_ns > now - SLOT_FREED_NS})
         todo = [s for s in window if s.seq is None and s.latched_us is None]
         while todo and slots < queue_room:  # in order: a later step never goes before an earlier one
-            bookings = []
+            bookings, wire_ns = [], 0
             while todo and len(bookings) < min(WINDOW, queue_room - slots):
-                batch, rows = self._overdue(todo, slots + len(bookings))
+                batch, rows = self._overdue(todo, slots + len(bookings), wire_ns)
                 todo = todo[len(batch):]
-                bookings.append((batch, rows))
+                wire = int(self.ris.schedule_wire_s(rows) * 1e9)
+                bookings.append((batch, rows, wire))
+                wire_ns += wire
             if not self._book_window(bookings):
                 break
             slots += len(bookings)
@@ -163,12 +165,13 @@ class DeviceTimedSteps(TimedSteps):
                 s.seq, s.reschedules = None, s.reschedules + 1
         self.last_booked_ns = 0
 
-    def _overdue(self, todo: list, queued: int) -> tuple[list, dict]:
+    def _overdue(self, todo: list, queued: int, after_wire_ns: int) -> tuple[list, dict]:
         """The next booking: one step, or, when the bookings fell behind (a stall), every step that
         can no longer be booked for its instant, together, so the run rejoins the plan at once
         instead of trailing it by the stall to the end (one SCHEDULE, one latch: the surface then
-        shows what their latches one after another would have left). Also the rows they change."""
-        soonest = soonest_booking_ns()
+        shows what their latches one after another would have left). Also the rows they change.
+        after_wire_ns: the wire time of the frames before it in its window (its soonest is later)."""
+        soonest = soonest_booking_ns() + after_wire_ns
         batch, rows = [todo[0]], dict(todo[0].rows)
         for step in todo[1:]:
             if step.planned_ns >= soonest or len(self.ris.chunks(sorted({**rows, **step.rows}))) > 1:
@@ -182,7 +185,7 @@ class DeviceTimedSteps(TimedSteps):
         return batch, rows
 
     def _book_window(self, bookings: list, not_before_ns: int = 0) -> bool:
-        """Bookings (steps, rows) sent in one window, each for its instant or the soonest possible,
+        """Bookings (steps, rows, wire ns) sent in one window, each for its instant or the soonest possible,
         and later than the one before it (the device orders equal instants by arrival, and in a
         window a frame lost on the way arrives after the ones behind it); whether all were taken.
         A device whose queue is still full takes them at the next turn; ones booked too late for
@@ -191,19 +194,19 @@ class DeviceTimedSteps(TimedSteps):
         pending step is booked again."""
         with self.lock:  # the instants are taken with the port held: waiting for it makes no step late
             floor, last, at_ns = max(soonest_booking_ns(), not_before_ns), self.last_booked_ns, []
-            for batch, rows in bookings:
+            for batch, _, wire_ns in bookings:
                 last = max(batch[0].planned_ns, floor, last + BOOKING_GAP_NS if last else 0)
                 at_ns.append(last)
-                floor += int(self.ris.schedule_wire_s(rows) * 1e9)  # the frames after it wait for it on the wire
-            requests = [(round(self.ris.clock.device_us(t)), rows) for t, (_, rows) in zip(at_ns, bookings)]
+                floor += wire_ns  # the frames after it wait for it on the wire
+            requests = [(round(self.ris.clock.device_us(t)), rows) for t, (_, rows, _) in zip(at_ns, bookings)]
             try:
                 replies = self.ris.schedule_window(requests)
                 with interrupts.held():  # what the device took is recorded before a signal raises
-                    for (batch, _), t, reply in zip(bookings, at_ns, replies):
+                    for (batch, _, _), t, reply in zip(bookings, at_ns, replies):
                         if isinstance(reply, fp.Ack):
                             self._booked(batch, reply.seq, t)
             except (KeyboardInterrupt, RisError):  # cut short: what may latch before the cancel is recorded
-                for (batch, _), t, seq in zip(bookings, at_ns, self.ris.window):
+                for (batch, _, _), t, seq in zip(bookings, at_ns, self.ris.window):
                     if seq is not None:
                         self._booked(batch, seq, t)
                 raise
@@ -226,7 +229,8 @@ class DeviceTimedSteps(TimedSteps):
             return False
         if reply.code != fp.NakCode.TIME_PAST or not_before_ns:
             raise self.ris.refused("SCHEDULE", reply)
-        log.warning("steps booked too late for the device; booked again", steps=[b[0].index for b, _ in bookings[first:]])
+        log.warning("steps booked too late for the device; booked again",
+                    steps=[b[0].index for b, _, _ in bookings[first:]])
         return self._book_window(bookings[first:], time.monotonic_ns() + int(3 * MIN_LEAD_S * 1e9))
 
     def _booked(self, batch: list, seq: int, at_ns: int) -> None:
