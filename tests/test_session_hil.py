@@ -390,8 +390,44 @@ def test_latched_reports_read_late_do_not_hold_the_bookings_back(chamber, tmp_pa
     late = [st["index"] for st in s["steps_detail"] if st["late"] and held_ns[0] <= st["planned_ns"] <= held_ns[1]]
     assert late == [], "booked late while the reports were"
     booked_us = [st["scheduled_us"] for st in s["steps_detail"]]
-    assert booked_us == sorted(booked_us) and all(st["crc_ok"] for st in s["steps_detail"]), "in order, each as planned"
+    assert booked_us == sorted(booked_us), "in order"
+    # each as planned: by its report, or, held here for longer than a lost one, learnt from STATUS
+    assert all(st["crc_ok"] or st["reported"] is False and st["crc_ok"] is None for st in s["steps_detail"])
     assert not backdoor.call("turntable")["moving"]
+
+
+def test_a_latched_report_lost_on_the_way_is_learnt_from_status(chamber, tmp_path):
+    """LATCHED is sent once (PROTOCOL.md 5): the first step's report and the last's reach the host
+    with a CRC error. Each step is latched from STATUS (its last latch at or after the booking),
+    the last one's table checked by TABLE_CRC; the run ends done, and the driver's table is the
+    surface's (before, the run waited for the reports and failed at the table's end)."""
+    inst, backdoor = chamber
+    on_latched, seen = inst.ris.on_latched, []
+
+    def garble_the_last(event):  # after 15 latches (step 0's learnt from STATUS): step 15's report
+        seen.append(event.seq)
+        if len(seen) == 15:
+            backdoor.call("garble_latched", n=1)
+        on_latched(event)
+
+    backdoor.call("garble_latched", n=1)  # step 0's
+    inst.ris.on_latched = garble_the_last
+    try:
+        result, latches = _run(chamber, tmp_path, plan="row-by-row")
+    finally:
+        del inst.ris.on_latched
+    s = result.summary
+    assert s["ended"] == "done" and s["steps_latched"] == 16 and len(latches) == 16
+    steps = s["steps_detail"]
+    assert [st["index"] for st in steps if st["reported"] is False] == [0, 15]
+    assert all(st["reported"] for st in steps[1:15])
+    true_ns = np.array([e["host_ns"] for e in latches])
+    assert np.max(np.abs(np.array([st["latched_ns"] for st in steps]) - true_ns)) / 1e3 <= LATCH_P99_US
+    assert steps[15]["crc_ok"] is True and steps[0]["crc_ok"] is None and s["crc_mismatches"] == 0
+    events = [e.get("event", "") for e in read_run(result.path)["streams"]["events"]]
+    assert sum(e.startswith("a LATCHED report never came") for e in events) == 2
+    assert np.array_equal(inst.ris.table, backdoor.call("state")["table"]), "the driver follows the surface"
+    assert backdoor.call("state")["queue_len"] == 0 and not backdoor.call("turntable")["moving"]
 
 
 def test_device_timing_rejoins_the_plan_after_a_stall(chamber, tmp_path):

@@ -175,6 +175,11 @@ class Chamber:
             ris.call(setattr, dev, "busy", int(n))
             return {}
 
+        def garble_latched(n: int = 1) -> dict:
+            """The next n LATCHED reports reach the host with a CRC error (LATCHED is never repeated)."""
+            ris.call(setattr, ris, "garble_latched", int(n))
+            return {}
+
         def queue_full(n: int = 1) -> dict:
             """The next n SCHEDULEs refused QUEUE_FULL, as by a device whose latches ran late."""
             ris.call(setattr, dev, "queue_full", int(n))
@@ -302,7 +307,8 @@ class Chamber:
             return {}
 
         return {"state": state, "latches": latches, "clock": clock, "corrupt": corrupt, "drop_replies": drop_replies,
-                "drop_acks": drop_replies, "busy": busy, "queue_full": queue_full, "delay": delay, "unplug": unplug, "plug": plug, "reset": reset,
+                "drop_acks": drop_replies, "busy": busy, "queue_full": queue_full, "garble_latched": garble_latched,
+                "delay": delay, "unplug": unplug, "plug": plug, "reset": reset,
                 "turntable": turntable, "turntable_fault": turntable_fault, "turntable_drag": turntable_drag,
                 "can_faults": can_faults, "drive": drive,
                 "can_unplug": can_unplug, "can_plug": can_plug, "positioner_fault": positioner_fault, "drive_objects": drive_objects,

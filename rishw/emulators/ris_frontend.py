@@ -57,6 +57,7 @@ class RisFrontend(SelectLoop):
         # faults, set through the backdoor
         self.corrupt_bytes = 0
         self.drop_replies = 0
+        self.garble_latched = 0  # the next LATCHED reports sent with a byte flipped, on every port (a CRC error)
         self.extra_delay_ns = 0
         self.extra_delay_count = 0
 
@@ -184,9 +185,10 @@ class RisFrontend(SelectLoop):
             now = time.monotonic_ns()
             if latch_next:
                 for event in self.device.due(due, now):
+                    garble, self.garble_latched = self.garble_latched > 0, max(0, self.garble_latched - 1)
                     for p in self.ports:
                         if p.fds():
-                            self._transmit(p, event, now)
+                            self._transmit(p, event, now, garble)
                 continue
             _, _, kind, port, payload = heapq.heappop(self._actions)
             if kind == "write":
@@ -199,7 +201,7 @@ class RisFrontend(SelectLoop):
                 for reply in self.device.reject(payload):
                     self._transmit(port, reply, now)
 
-    def _transmit(self, port, reply: fp.Message, now: int) -> None:
+    def _transmit(self, port, reply: fp.Message, now: int, garble: bool = False) -> None:
         if self.drop_replies and not isinstance(reply, fp.Latched):
             self.drop_replies -= 1
             return
@@ -208,6 +210,8 @@ class RisFrontend(SelectLoop):
             self.extra_delay_count -= 1
             delay = self.extra_delay_ns
         data = fp.encode(reply)
+        if garble:
+            data = data[:1] + bytes([data[1] ^ (0x01 if data[1] != 0x01 else 0x02)]) + data[2:]  # never a 0 delimiter
         key = id(port)
         start = max(now + delay, self._tx_busy[key])
         done = start + len(data) * self.byte_ns

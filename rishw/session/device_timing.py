@@ -33,6 +33,7 @@ MIN_LEAD_S = 0.03  # the soonest a booking can be for (the frame's way there, a 
 RESCHEDULE_US = 300.0  # a prediction that moved more than this rebooks what is pending
 REBOOK_LEAD_S = MIN_LEAD_S + 0.01  # and a CANCEL_SCHEDULE's round trip (3.8 ms median at 115200 baud)
 SLOT_FREED_NS = 2_000_000  # a booking this far past its instant has left the device's queue, reported or not
+UNREPORTED_S = 0.1  # a booking this far past its instant with no LATCHED report: STATUS is asked (a report lost)
 LOOP_S = 0.002
 WINDOW = 8  # bookings sent before their replies are read: a round trip for eight (PROTOCOL.md: up to 16)
 BOOKING_GAP_NS = 2_000  # between two bookings' instants at least: never one device microsecond for two
@@ -102,6 +103,7 @@ class DeviceTimedSteps(TimedSteps):
         self.by_seq: dict[int, list] = {}  # a booking's seq -> its steps
         self.last_booked_ns = 0
         self.refused = 0  # QUEUE_FULL refusals in a row
+        self.next_status_ns = 0  # the next STATUS for reports not come, not before then
 
     def execute(self, deadline_s: float) -> None:
         """Until every step has latched; an error if one has not by deadline_s (monotonic)."""
@@ -114,6 +116,7 @@ class DeviceTimedSteps(TimedSteps):
                 now = time.monotonic_ns()
                 self._book(self.window(line, now), now, queue_room)
             self._collect()
+            self._settle_unreported()
             time.sleep(LOOP_S)
 
     def _pending(self) -> list:
@@ -255,14 +258,44 @@ class DeviceTimedSteps(TimedSteps):
             while events:
                 self._latched(events.popleft())
 
-    def _latched(self, event) -> None:
+    def _settle_unreported(self) -> None:
+        """LATCHED is sent once (PROTOCOL.md 5): a report lost on the way (a CRC error) left its
+        step waiting, and the run failed at its end though the surface had switched. A booking
+        UNREPORTED_S past its instant with no report is asked of STATUS: at or before its
+        last_latch_us, it ran, at its instant (a timer compare strobes it), and TABLE_CRC says what
+        the surface shows if it was the latest latch. Its rows go to the driver's table as its
+        report's would have."""
+        now = time.monotonic_ns()
+        lost = [s for s in self._pending() if s.scheduled_ns < now - UNREPORTED_S * 1e9]
+        if not lost or now < self.next_status_ns:
+            return
+        self.next_status_ns = now + int(UNREPORTED_S * 1e9)
+        with self.lock:
+            status, crc = self.ris.status(), self.ris.table_crc()
+            self.collect_locked()  # the reports that came before the replies
+        last_us = status.last_latch_us
+        ran = {s.seq: s.scheduled_us for s in lost if s.latched_us is None and last_us != fp.NO_TIME
+               and s.scheduled_us <= last_us}
+        latest_us = max((s.scheduled_us for s in self.steps if s.seq is not None and s.scheduled_us <= last_us),
+                        default=None)
+        for seq, t_us in sorted(ran.items(), key=lambda item: item[1]):
+            event = fp.Latched(seq=seq, t_us=t_us, crc=crc, queue_len=status.queue_len)
+            log.warning("a LATCHED report never came: the step latched, by STATUS", steps=[s.index for s in
+                        self.by_seq[seq]], crc_checked=t_us == latest_us)
+            self.ris.on_latched(event)
+            self._latched(event, reported=False, crc_known=t_us == latest_us)
+
+    def _latched(self, event, reported: bool = True, crc_known: bool = True) -> None:
         batch = self.by_seq.get(event.seq, [])
         for step in batch:
             if step.latched_us is None and step.seq == event.seq:
                 step.latched_us = event.t_us
                 step.latched_ns = self.ris.clock.host_ns(event.t_us)
-                step.crc_ok = event.crc == batch[-1].crc  # the table after the booking's last step
-                if not step.crc_ok:
+                step.reported = reported
+                # the table after the booking's last step; unknown for a step latched by STATUS
+                # whose latch a later one's overwrote
+                step.crc_ok = event.crc == batch[-1].crc if crc_known else None
+                if step.crc_ok is False:
                     log.error("step latched, but the surface does not hold the plan's table after it",
                               step=step.index, crc=f"0x{event.crc:04x}", wanted=f"0x{batch[-1].crc:04x}")
                 self.run.on_latched(step)

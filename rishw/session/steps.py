@@ -37,6 +37,7 @@ class StepRecord:
     took_over: bool | None = None  # written by the other step process: its claimer was not run in time
     latched_us: int | None = None  # LATCHED: the device's own latch instant
     latched_ns: int | None = None  # that, in host time through the clock fit
+    reported: bool | None = None  # device timing: False where LATCHED was lost (latched_us: the booking's, by STATUS)
     angle_at_switch_deg: float | None = None  # from the position stream, at latched_ns
     late: bool = False  # scheduled or written after its planned instant
     booked_with: int | None = None  # device timing: overdue, booked together with the steps up to this one
