@@ -139,6 +139,11 @@ def test_an_instrument_fault_mid_run_ends_it_with_the_table_stopped(chamber, fau
     ended = run["summary"]["ended"]
     assert run["finished"] and ended.startswith("fault: ") and named in ended, ended
     assert any(e.get("event") == "run ended" and e.get("ended") == ended for e in run["streams"]["events"])
+    names = [e.get("event") for e in run["streams"]["events"]]
+    if fault == "ris_unplugged":  # what was booked latches on unseen: said, not hidden
+        assert "pending timed latches not cancelled" in names
+    else:
+        assert "pending timed latches not cancelled" not in names and backdoor.call("state")["queue_len"] == 0
 
 
 def test_a_speed_a_preset_positioner_cannot_turn_at_is_refused_before_anything_moves(tmp_path):

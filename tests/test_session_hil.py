@@ -53,6 +53,7 @@ def test_row_by_row_device_timed_against_the_truth(chamber, tmp_path):
     result, latches = _run(chamber, tmp_path, plan="row-by-row")
     s = result.summary
     assert s["ended"] == "done" and s["steps_latched"] == s["steps"] == 16
+    assert s["timing"] == "device" and s["lateness_us"] is None, "no host write to be late"
     steps = s["steps_detail"]
     assert len(latches) == 16, "each step latched once on the device"
     true_ns = np.array([e["host_ns"] for e in latches])
@@ -345,6 +346,15 @@ def test_an_aperture_longer_than_the_meters_timeout_allows_is_refused_before_any
             run(SessionSpec(name="t", aperture_s=1.0), config.load(None), inst, tmp_path)
     finally:
         inst.powermeter.timeout_ms = timeout_ms
+    assert backdoor.call("turntable")["position_deg"] == at_deg and not any(tmp_path.iterdir())
+
+
+def test_device_timing_on_a_clock_fit_too_short_is_refused_before_anything_moves(chamber, tmp_path):
+    inst, backdoor = chamber
+    at_deg = backdoor.call("turntable")["position_deg"]
+    with pytest.raises(ConfigError, match=r"^session clock_history_s = 0.5: device timing books in the controller's "
+                                          r"clock, whose fit needs 1 s of history at least .*nothing moved$"):
+        run(SessionSpec(name="t", clock_history_s=0.5), config.load(None), inst, tmp_path)
     assert backdoor.call("turntable")["position_deg"] == at_deg and not any(tmp_path.iterdir())
 
 
