@@ -253,6 +253,42 @@ def test_a_switch_whose_write_was_never_reported_is_recorded_from_its_ack(chambe
     assert len(said) == 1 and said[0]["steps"] == sorted(unreported), said
 
 
+def test_a_host_timed_step_whose_frame_is_lost_on_the_line_ends_the_run_at_once(chamber, tmp_path, monkeypatch):
+    """Step 5's frame reaches the controller garbled (dropped, unanswered): the steps
+    after it would write their rows on a table not the plan's. The run ends ACK_WAIT_S after the
+    write, the table stopped, and says which step (before, it turned on to the table's end)."""
+    from rishw.drivers.ris import RisError
+    from rishw.session.host_timing import ACK_WAIT_S, HostTimedSteps
+
+    inst, backdoor = chamber
+    acknowledged = HostTimedSteps._acknowledged
+
+    def garble_the_next(self, step, reply):  # the clock keeper pauses: the next bytes are step 5's frame
+        acknowledged(self, step, reply)
+        if step.index == 4:
+            backdoor.call("corrupt", n=3)
+
+    monkeypatch.setattr(HostTimedSteps, "_acknowledged", garble_the_next)
+    def bad_frames():
+        counters = backdoor.call("state")["counters"]
+        return counters["crc_errors"] + counters["framing_errors"]
+
+    bad = bad_frames()
+    with pytest.raises(RisError, match=r"^steps \[5\] written and not acknowledged within 0.5 s: a frame or its reply "
+                                       r"lost on the line"):
+        run(SessionSpec(name="t", timing="host", clock_history_s=HISTORY_S), config.load(None), inst, tmp_path)
+    assert bad_frames() == bad + 1, "the device dropped the frame"
+    assert not backdoor.call("turntable")["moving"]
+    (path,) = tmp_path.iterdir()
+    on_disk = read_run(path)
+    s = on_disk["summary"]
+    assert on_disk["finished"] and s["ended"].startswith("fault: steps [5] written and not acknowledged")
+    steps = s["steps_detail"]
+    assert steps[5]["write_ns"] is not None and steps[5]["latched_ns"] is None
+    # ended ACK_WAIT_S after the write (8 steps of 62.5 ms), not at the table's end
+    assert steps[15]["write_ns"] is None and s["steps_latched"] <= 5 + ACK_WAIT_S / 0.0625 + 2
+
+
 def test_a_controller_without_the_timed_latch_queue_is_host_timed_by_default(tmp_path):
     """timing defaults to what INFO reports: device with the queue, host without it; device
     timing asked of a controller without the queue is refused before anything moves."""

@@ -279,11 +279,11 @@ class DeviceTimedSteps(TimedSteps):
         latest_us = max((s.scheduled_us for s in self.steps if s.seq is not None and s.scheduled_us <= last_us),
                         default=None)
         for seq, t_us in sorted(ran.items(), key=lambda item: item[1]):
-            event = fp.Latched(seq=seq, t_us=t_us, crc=crc, queue_len=status.queue_len)
-            log.warning("a LATCHED report never came: the step latched, by STATUS", steps=[s.index for s in
-                        self.by_seq[seq]], crc_checked=t_us == latest_us)
+            event, latest = fp.Latched(seq=seq, t_us=t_us, crc=crc, queue_len=status.queue_len), t_us == latest_us
+            log.warning("a LATCHED report never came: the step latched, by STATUS",
+                        steps=[s.index for s in self.by_seq[seq]], crc_checked=latest)
             self.ris.on_latched(event)
-            self._latched(event, reported=False, crc_known=t_us == latest_us)
+            self._latched(event, reported=False, crc_known=latest)
 
     def _latched(self, event, reported: bool = True, crc_known: bool = True) -> None:
         batch = self.by_seq.get(event.seq, [])

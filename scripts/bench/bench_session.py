@@ -4,9 +4,12 @@ has them, and on one), and a naive `time.sleep(PERIOD)` loop (the baseline, in t
 against the same truth), idle or with two CPU hogs (--load).
 
 For each: the host lateness (deadline -> write; host timing and the baseline), the latch error
-(the emulator's true latch instant against the step's planned instant) and the angle error (the
-emulator's true turntable angle at the true latch against theta_k), p50 / p99 / max of absolute
-values, the drift of the last step, and the level readings lost.
+(the emulator's true latch instant against the instant the step was sent for: booked, or
+handed to the step processes; the baseline's t0 + t_k) and the angle error (the emulator's true
+turntable angle at the true latch against theta_k: what also shows a step sent late), p50 / p99
+/ max of absolute values, the steps late, the drift of the last step, and the level readings
+lost. The RIS link at 921600 baud (--baud), the turntable with its CAN link process
+(`can_link = true`).
 
     python scripts/bench/bench_session.py [--steps 2000] [--period 0.005] [--load] [--baud 921600]
         [--timing device|host|host-1cpu]
