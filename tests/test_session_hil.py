@@ -18,7 +18,7 @@ from emulator_process import emulator
 from rishw import config, logs
 from rishw.emulators.backdoor import BackdoorClient
 from rishw.errors import ConfigError
-from rishw.interrupts import ESTOP, SIGNALS, signals_raise
+from rishw.interrupts import ESTOP, SIGNALS, Interrupted, signals_raise
 from rishw.session import SessionSpec, connect, emulated_sections, run, sections_from_endpoints
 from rishw.session.analysis import samples_from_readings
 from rishw.session.device_timing import HORIZON_S, WINDOW
@@ -160,6 +160,32 @@ def test_signals_while_the_run_ends_do_not_cut_its_ending_short(chamber, tmp_pat
     assert "turntable quick stop sent: emergency stop" in names and names[-1] == "run ended"
     assert [e["quick_stop"] for e in events if e.get("event") == "turntable stopped" and "why" in e] == [True]
     assert backdoor.call("turntable")["last_stop"]["quick"], "the drive's truth: a quick stop"
+    assert not backdoor.call("turntable")["moving"] and backdoor.call("state")["queue_len"] == 0
+
+
+def test_a_first_signal_just_as_the_run_ends_still_stops_and_records_it(chamber, tmp_path, monkeypatch):
+    """A first SIGTERM in the instant between the run's end (here done) and its ending's hold on
+    signals: the ending runs for the signal (before, it was cut short: no summary, the table left
+    to the instruments' close)."""
+    from rishw.session.run import Run
+
+    inst, backdoor = chamber
+    finish, calls = Run._finish, []
+
+    def signal_first(self, ended, *rest):
+        calls.append(ended)
+        if len(calls) == 1:
+            raise Interrupted(signal.SIGTERM)
+        return finish(self, ended, *rest)
+
+    monkeypatch.setattr(Run, "_finish", signal_first)
+    with pytest.raises(Interrupted):
+        _run(chamber, tmp_path, plan="row-by-row")
+    assert calls == ["done", "SIGTERM"]
+    (path,) = tmp_path.iterdir()
+    on_disk = read_run(path)
+    assert on_disk["finished"] and on_disk["summary"]["ended"] == "SIGTERM"
+    assert any(e.get("event") == "turntable stopped" and e.get("why") == "SIGTERM" for e in on_disk["streams"]["events"])
     assert not backdoor.call("turntable")["moving"] and backdoor.call("state")["queue_len"] == 0
 
 

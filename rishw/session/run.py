@@ -78,6 +78,7 @@ class Run:
         self._host_steps: HostTimedSteps | None = None
         self._device_steps: DeviceTimedSteps | None = None
         self._failure_at_signal: Exception | None = None
+        self._finishing = False  # the ending has begun: a signal no longer raises
 
     # ------------------------------------------------------------------ the whole run
     def execute(self) -> RunResult:
@@ -117,7 +118,14 @@ class Run:
             ended = f"fault: {type(exc).__name__}: {exc}"
             raise
         finally:
-            self.result = self._finish(ended, moved, listener, sink)
+            try:
+                self.result = self._finish(ended, moved, listener, sink)
+            except Interrupted as late:  # a first signal before the ending held them: it ends for the signal
+                if self._finishing:
+                    raise
+                self._failure_at_signal = late.failure
+                self.result = self._finish(late.ended, moved, listener, sink)
+                raise
         return self.result
 
     def _check(self):
@@ -296,6 +304,7 @@ class Run:
     # ------------------------------------------------------------------ the end, on every path
     def _finish(self, ended: str, moved: bool, listener, sink) -> RunResult:
         with interrupts.stopping():  # a signal now must not cut short the stop it asks for
+            self._finishing = True
             # the steps end beside the stop, not after it (a stop takes up to 3 s to confirm)
             ender = threading.Thread(target=self._end_steps, name="end of the steps", daemon=True)
             ender.start()
