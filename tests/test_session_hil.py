@@ -185,7 +185,8 @@ def test_a_first_signal_just_as_the_run_ends_still_stops_and_records_it(chamber,
     (path,) = tmp_path.iterdir()
     on_disk = read_run(path)
     assert on_disk["finished"] and on_disk["summary"]["ended"] == "SIGTERM"
-    assert any(e.get("event") == "turntable stopped" and e.get("why") == "SIGTERM" for e in on_disk["streams"]["events"])
+    events = on_disk["streams"]["events"]
+    assert any(e.get("event") == "turntable stopped" and e.get("why") == "SIGTERM" for e in events)
     assert not backdoor.call("turntable")["moving"] and backdoor.call("state")["queue_len"] == 0
 
 
