@@ -270,6 +270,7 @@ def test_a_bug_is_one_line_and_the_traceback_only_on_request(capsys, monkeypatch
     ('plan = "direct"\nsteps = 8\n', "steps = 8: the direct plan has none"),
     ('plan = "row-by-row"\nflips = 8\n', "flips = 8: the row-by-row plan has none"),
     ('clock_history_s = 120\n', "session clock_history_s = 120: must be from 0 to 55"),
+    ('timing = "device"\nclock_history_s = 1\n', "session clock_history_s = 1: device timing books in the controller"),
 ])
 def test_bad_session_files_name_the_key_and_nothing_moves(capsys, tmp_path, text, needle):
     session = tmp_path / "bad.toml"

@@ -4,6 +4,7 @@ the true latch instants and the true turntable angle at them."""
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import os
 import signal
@@ -60,8 +61,8 @@ def test_row_by_row_device_timed_against_the_truth(chamber, tmp_path):
     # latch error: the true latch against the instant the session booked
     booked_ns = np.array([st["scheduled_ns"] for st in steps])
     latch_error_us = np.abs(true_ns - booked_ns) / 1e3
-    # the clock fit's error, against the target (p99 50 us): 1-10 us max in 14 runs of this test,
-    # 8 of them beside two CPU hogs (2026-12-25, docs/session.md)
+    # the clock fit's error, against the target (p99 50 us; of 16 steps, about the worst): 1-10 us
+    # max in 14 runs of this test, 8 of them beside two CPU hogs (2026-12-25, docs/session.md)
     assert np.percentile(latch_error_us, 99) <= LATCH_P99_US, latch_error_us
     # and the session's own record of each latch (LATCHED, through the clock fit) against the true one
     reported_us = np.abs(np.array([st["latched_ns"] for st in steps]) - true_ns) / 1e3
@@ -281,30 +282,28 @@ def test_a_switch_whose_write_was_never_reported_is_recorded_from_its_ack(chambe
 
 
 def test_a_host_timed_step_whose_frame_is_lost_on_the_line_ends_the_run_at_once(chamber, tmp_path, monkeypatch):
-    """Step 5's frame reaches the controller garbled (dropped, unanswered): the steps
-    after it would write their rows on a table not the plan's. The run ends ACK_WAIT_S after the
-    write, the table stopped, and says which step (before, it turned on to the table's end)."""
+    """Step 5's frame reaches the controller with a CRC error (dropped, unanswered): the steps
+    after it would write their rows on a table not the plan's. The run ends ACK_WAIT_S after its
+    reply was due, the table stopped, and says which step (before, it turned on to the table's end)."""
     from rishw.drivers.ris import RisError
     from rishw.session.host_timing import ACK_WAIT_S, HostTimedSteps
 
     inst, backdoor = chamber
-    acknowledged = HostTimedSteps._acknowledged
+    start = HostTimedSteps.start
 
-    def garble_the_next(self, step, reply):  # the clock keeper pauses: the next bytes are step 5's frame
-        acknowledged(self, step, reply)
-        if step.index == 4:
-            backdoor.call("corrupt", n=3)
+    def garble_step_5(self):  # its CRC's last byte changed (never to the 0 delimiter), as by noise on the line
+        start(self)
+        frame = self.prepared[5].frame
+        self.prepared[5] = dataclasses.replace(self.prepared[5], frame=frame[:-2] + bytes([frame[-2] % 255 + 1])
+                                               + frame[-1:])
 
-    monkeypatch.setattr(HostTimedSteps, "_acknowledged", garble_the_next)
-    def bad_frames():
-        counters = backdoor.call("state")["counters"]
-        return counters["crc_errors"] + counters["framing_errors"]
+    monkeypatch.setattr(HostTimedSteps, "start", garble_step_5)
 
-    bad = bad_frames()
-    with pytest.raises(RisError, match=r"^steps \[5\] written and not acknowledged within 0.5 s: a frame or its reply "
-                                       r"lost on the line"):
+    crc_errors = backdoor.call("state")["counters"]["crc_errors"]
+    with pytest.raises(RisError, match=r"^steps \[5\] written and not acknowledged 0.5 s after their replies were "
+                                       r"due: a frame or its reply lost on the line"):
         run(SessionSpec(name="t", timing="host", clock_history_s=HISTORY_S), config.load(None), inst, tmp_path)
-    assert bad_frames() == bad + 1, "the device dropped the frame"
+    assert backdoor.call("state")["counters"]["crc_errors"] == crc_errors + 1, "the device dropped the frame"
     assert not backdoor.call("turntable")["moving"]
     (path,) = tmp_path.iterdir()
     on_disk = read_run(path)
@@ -312,8 +311,8 @@ def test_a_host_timed_step_whose_frame_is_lost_on_the_line_ends_the_run_at_once(
     assert on_disk["finished"] and s["ended"].startswith("fault: steps [5] written and not acknowledged")
     steps = s["steps_detail"]
     assert steps[5]["write_ns"] is not None and steps[5]["latched_ns"] is None
-    # ended ACK_WAIT_S after the write (8 steps of 62.5 ms), not at the table's end
-    assert steps[15]["write_ns"] is None and s["steps_latched"] <= 5 + ACK_WAIT_S / 0.0625 + 2
+    # ended ACK_WAIT_S after the reply was due (8 steps of 62.5 ms), not at the table's end
+    assert steps[15]["write_ns"] is None and s["steps_latched"] <= 5 + ACK_WAIT_S / 0.0625 + 4
 
 
 def test_a_controller_without_the_timed_latch_queue_is_host_timed_by_default(tmp_path):
@@ -415,9 +414,9 @@ def test_an_aperture_longer_than_the_meters_timeout_allows_is_refused_before_any
 def test_device_timing_on_a_clock_fit_too_short_is_refused_before_anything_moves(chamber, tmp_path):
     inst, backdoor = chamber
     at_deg = backdoor.call("turntable")["position_deg"]
-    with pytest.raises(ConfigError, match=r"^session clock_history_s = 0.5: device timing books in the controller's "
-                                          r"clock, whose fit needs 1 s of history at least .*nothing moved$"):
-        run(SessionSpec(name="t", clock_history_s=0.5), config.load(None), inst, tmp_path)
+    with pytest.raises(ConfigError, match=r"^session clock_history_s = 1.5: device timing books in the controller's "
+                                          r"clock, whose fit needs 2 s of history at least .*nothing moved$"):
+        run(SessionSpec(name="t", clock_history_s=1.5), config.load(None), inst, tmp_path)
     assert backdoor.call("turntable")["position_deg"] == at_deg and not any(tmp_path.iterdir())
 
 
@@ -453,6 +452,7 @@ def test_latched_reports_read_late_do_not_hold_the_bookings_back(chamber, tmp_pa
                                  clock_history_s=HISTORY_S), config.load(None), inst, tmp_path, plan=plan)
     finally:
         del inst.ris.read_events, inst.ris.schedule_window
+        backdoor.call("queue_full", n=0)
     s = result.summary
     assert hold["until"] is not None and refused, "the reports were held, a booking refused"
     assert all(isinstance(r, fp.Nak) and r.code == fp.NakCode.QUEUE_FULL for r in refused), refused
@@ -475,20 +475,11 @@ def test_a_latched_report_lost_on_the_way_is_learnt_from_status(chamber, tmp_pat
     the last one's table checked by TABLE_CRC; the run ends done, and the driver's table is the
     surface's (before, the run waited for the reports and failed at the table's end)."""
     inst, backdoor = chamber
-    on_latched, seen = inst.ris.on_latched, []
-
-    def garble_the_last(event):  # after 15 latches (step 0's learnt from STATUS): step 15's report
-        seen.append(event.seq)
-        if len(seen) == 15:
-            backdoor.call("garble_latched", n=1)
-        on_latched(event)
-
-    backdoor.call("garble_latched", n=1)  # step 0's
-    inst.ris.on_latched = garble_the_last
+    backdoor.call("garble_latched", at=[0, 15])  # the run's first LATCHED reports are its steps'
     try:
         result, latches = _run(chamber, tmp_path, plan="row-by-row")
     finally:
-        del inst.ris.on_latched
+        backdoor.call("garble_latched", at=[])
     s = result.summary
     assert s["ended"] == "done" and s["steps_latched"] == 16 and len(latches) == 16
     steps = s["steps_detail"]

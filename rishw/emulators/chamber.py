@@ -175,9 +175,12 @@ class Chamber:
             ris.call(setattr, dev, "busy", int(n))
             return {}
 
-        def garble_latched(n: int = 1) -> dict:
-            """The next n LATCHED reports reach the host with a CRC error (LATCHED is never repeated)."""
-            ris.call(setattr, ris, "garble_latched", int(n))
+        def garble_latched(at: list) -> dict:
+            """The LATCHED reports at these places from now on (0: the next) reach the host with a CRC
+            error (LATCHED is never repeated); [] for none."""
+            def arm():
+                ris.garble_latched, ris.latched_sent = {int(i) for i in at}, 0
+            ris.call(arm)
             return {}
 
         def queue_full(n: int = 1) -> dict:

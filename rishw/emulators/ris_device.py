@@ -206,8 +206,10 @@ class RisDevice:
                 return [rows]
             if msg.t_us <= now_us:
                 return [self._nak(msg.TYPE, fp.NakCode.TIME_PAST, msg.seq)]
-            if len(self.queue) >= self.queue_depth or self.queue_full:
-                self.queue_full = max(0, self.queue_full - 1)
+            if len(self.queue) >= self.queue_depth:
+                return [self._nak(msg.TYPE, fp.NakCode.QUEUE_FULL, msg.seq)]
+            if self.queue_full:
+                self.queue_full -= 1
                 return [self._nak(msg.TYPE, fp.NakCode.QUEUE_FULL, msg.seq)]
             bisect.insort(self.queue, Scheduled(msg.t_us, self._next_order(), msg.seq, rows))
             return [self._ack(msg, now_us)]

@@ -57,7 +57,8 @@ class RisFrontend(SelectLoop):
         # faults, set through the backdoor
         self.corrupt_bytes = 0
         self.drop_replies = 0
-        self.garble_latched = 0  # the next LATCHED reports sent with a byte flipped, on every port (a CRC error)
+        self.garble_latched: set[int] = set()  # LATCHED reports to send with a CRC error (0: the next), every port
+        self.latched_sent = 0  # LATCHED reports sent since garble_latched was set
         self.extra_delay_ns = 0
         self.extra_delay_count = 0
 
@@ -185,7 +186,7 @@ class RisFrontend(SelectLoop):
             now = time.monotonic_ns()
             if latch_next:
                 for event in self.device.due(due, now):
-                    garble, self.garble_latched = self.garble_latched > 0, max(0, self.garble_latched - 1)
+                    garble, self.latched_sent = self.latched_sent in self.garble_latched, self.latched_sent + 1
                     for p in self.ports:
                         if p.fds():
                             self._transmit(p, event, now, garble)
@@ -210,8 +211,8 @@ class RisFrontend(SelectLoop):
             self.extra_delay_count -= 1
             delay = self.extra_delay_ns
         data = fp.encode(reply)
-        if garble:
-            data = data[:1] + bytes([data[1] ^ (0x01 if data[1] != 0x01 else 0x02)]) + data[2:]  # never a 0 delimiter
+        if garble:  # the CRC's last byte changed, never to the 0 delimiter
+            data = data[:-2] + bytes([data[-2] % 255 + 1]) + data[-1:]
         key = id(port)
         start = max(now + delay, self._tx_busy[key])
         done = start + len(data) * self.byte_ns

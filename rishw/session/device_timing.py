@@ -104,6 +104,7 @@ class DeviceTimedSteps(TimedSteps):
         self.last_booked_ns = 0
         self.refused = 0  # QUEUE_FULL refusals in a row
         self.next_status_ns = 0  # the next STATUS for reports not come, not before then
+        self.latest_reported_us = -1  # the device instant of the latest latch reported
 
     def execute(self, deadline_s: float) -> None:
         """Until every step has latched; an error if one has not by deadline_s (monotonic)."""
@@ -205,13 +206,13 @@ class DeviceTimedSteps(TimedSteps):
             try:
                 replies = self.ris.schedule_window(requests)
                 with interrupts.held():  # what the device took is recorded before a signal raises
-                    for (batch, _, _), t, reply in zip(bookings, at_ns, replies):
+                    for (batch, _, _), t, (t_us, _), reply in zip(bookings, at_ns, requests, replies):
                         if isinstance(reply, fp.Ack):
-                            self._booked(batch, reply.seq, t)
+                            self._booked(batch, reply.seq, t, t_us)
             except (KeyboardInterrupt, RisError):  # cut short: what may latch before the cancel is recorded
-                for (batch, _, _), t, seq in zip(bookings, at_ns, self.ris.window):
+                for (batch, _, _), t, (t_us, _), seq in zip(bookings, at_ns, requests, self.ris.window):
                     if seq is not None:
-                        self._booked(batch, seq, t)
+                        self._booked(batch, seq, t, t_us)
                 raise
         taken = [isinstance(r, fp.Ack) for r in replies]
         if all(taken):
@@ -236,9 +237,9 @@ class DeviceTimedSteps(TimedSteps):
                     steps=[b[0].index for b, _, _ in bookings[first:]])
         return self._book_window(bookings[first:], time.monotonic_ns() + int(3 * MIN_LEAD_S * 1e9))
 
-    def _booked(self, batch: list, seq: int, at_ns: int) -> None:
+    def _booked(self, batch: list, seq: int, at_ns: int, t_us: int) -> None:
+        """A booking taken: at_ns, and t_us as sent (the clock fit may have moved since)."""
         self.last_booked_ns = at_ns  # the next booking is not for an earlier instant
-        t_us = round(self.ris.clock.device_us(at_ns))
         for step in batch:
             step.late = step.late or at_ns > step.planned_ns
             step.seq, step.scheduled_ns, step.scheduled_us = seq, at_ns, t_us
@@ -262,28 +263,34 @@ class DeviceTimedSteps(TimedSteps):
         """LATCHED is sent once (PROTOCOL.md 5): a report lost on the way (a CRC error) left its
         step waiting, and the run failed at its end though the surface had switched. A booking
         UNREPORTED_S past its instant with no report is asked of STATUS: at or before its
-        last_latch_us, it ran, at its instant (a timer compare strobes it), and TABLE_CRC says what
-        the surface shows if it was the latest latch. Its rows go to the driver's table as its
-        report's would have."""
+        last_latch_us, it ran (the queue runs in time order). Its latch instant is its booking's
+        (a timer compare strobes it), and TABLE_CRC, read after the STATUS, checks its table where
+        it was the latest latch and none came between. The driver's table takes its rows, or is
+        forgotten where their order is not known (a later latch reported first)."""
         now = time.monotonic_ns()
+        if now < self.next_status_ns:
+            return
         lost = [s for s in self._pending() if s.scheduled_ns < now - UNREPORTED_S * 1e9]
-        if not lost or now < self.next_status_ns:
+        if not lost:
             return
         self.next_status_ns = now + int(UNREPORTED_S * 1e9)
         with self.lock:
-            status, crc = self.ris.status(), self.ris.table_crc()
-            self.collect_locked()  # the reports that came before the replies
-        last_us = status.last_latch_us
-        ran = {s.seq: s.scheduled_us for s in lost if s.latched_us is None and last_us != fp.NO_TIME
-               and s.scheduled_us <= last_us}
-        latest_us = max((s.scheduled_us for s in self.steps if s.seq is not None and s.scheduled_us <= last_us),
-                        default=None)
-        for seq, t_us in sorted(ran.items(), key=lambda item: item[1]):
-            event, latest = fp.Latched(seq=seq, t_us=t_us, crc=crc, queue_len=status.queue_len), t_us == latest_us
+            last_us = self.ris.status().last_latch_us
+            crc = self.ris.table_crc()
+            self.collect_locked()  # the reports that came before the replies: what latched up to the CRC
+        if last_us == fp.NO_TIME:
+            return
+        ran = {s.seq: s.scheduled_us for s in lost if s.latched_us is None and s.scheduled_us <= last_us}
+        ran = sorted(ran.items(), key=lambda item: item[1])
+        for seq, t_us in ran:
+            latest = t_us == last_us and self.latest_reported_us < last_us  # and nothing latched since
+            event = fp.Latched(seq=seq, t_us=t_us, crc=crc, queue_len=0)
             log.warning("a LATCHED report never came: the step latched, by STATUS",
                         steps=[s.index for s in self.by_seq[seq]], crc_checked=latest)
             self.ris.on_latched(event)
             self._latched(event, reported=False, crc_known=latest)
+        if ran and self.ris.table is not None and self.ris.crc_of(self.ris.table) != crc:
+            self.ris.table = None  # applied out of order: read it to know
 
     def _latched(self, event, reported: bool = True, crc_known: bool = True) -> None:
         batch = self.by_seq.get(event.seq, [])
@@ -292,6 +299,8 @@ class DeviceTimedSteps(TimedSteps):
                 step.latched_us = event.t_us
                 step.latched_ns = self.ris.clock.host_ns(event.t_us)
                 step.reported = reported
+                if reported:
+                    self.latest_reported_us = max(self.latest_reported_us, event.t_us)
                 # the table after the booking's last step; unknown for a step latched by STATUS
                 # whose latch a later one's overwrote
                 step.crc_ok = event.crc == batch[-1].crc if crc_known else None

@@ -30,7 +30,7 @@ log = structlog.get_logger("rishw.session")
 READY_TIMEOUT_S = 10.0
 LATE_WRITE_NS = 50_000  # a write this long after its deadline is a late step (the target: 99 % within it)
 LAST_ACKS_S = 0.5  # at the end, the ACKs of the last writes are waited for this long (beside the stop)
-ACK_WAIT_S = 0.5  # a write this long unacknowledged: its frame or its ACK was lost (a few ms on a sound link)
+ACK_WAIT_S = 0.5  # a write unacknowledged this long after its reply was due: its frame or its ACK was lost
 
 
 def step_cpus(settings: dict) -> list[int]:
@@ -196,20 +196,22 @@ class HostTimedSteps(TimedSteps):
             if line is not None:
                 now = time.monotonic_ns()
                 self._hand_over(self.window(line, now), now, wire_ns)
+            read_ns = time.monotonic_ns()  # before the read: an ACK that came meanwhile is read below
             self._collect()
-            self._check_acknowledged()
+            self._check_acknowledged(read_ns)
             time.sleep(LOOP_S)
 
-    def _check_acknowledged(self) -> None:
+    def _check_acknowledged(self, read_ns: int) -> None:
         """A frame lost on the line (the controller drops one with a CRC error unanswered) or its
         ACK lost: the step's switch is not known, and the steps after it write their rows on a
         table that may not be the plan's. The run ends at once, saying so (it went on to the
-        table's end before, and failed there)."""
-        now = time.monotonic_ns()
-        lost = sorted(s.index for s in self.written.values() if now - s.write_ns > ACK_WAIT_S * 1e9)
+        table's end before, and failed there). read_ns: when the port was last read empty."""
+        lost = sorted(s.index for s in self.written.values()
+                      if read_ns - s.write_ns > (ACK_WAIT_S + self.ris.timeout_for(self.prepared[s.index].frame)) * 1e9)
         if lost:
-            raise RisError(f"steps {lost} written and not acknowledged within {ACK_WAIT_S:g} s: a frame or its "
-                           f"reply lost on the line; what the surface shows is not known, check the RIS link")
+            raise RisError(f"steps {lost} written and not acknowledged {ACK_WAIT_S:g} s after their replies were "
+                           f"due: a frame or its reply lost on the line; what the surface shows is not known, "
+                           f"check the RIS link")
 
     def _hand_over(self, window: list, now: int, wire_ns: dict) -> None:
         for step in window:

@@ -48,7 +48,6 @@ OFF_SPEED_S = 0.5  # past from_deg, off the run's speed by more than the angle f
 RUNUP_S = 2.0  # ... or, if it never was at speed yet (a slow run-up), this long
 OVERRUN_S = 0.5  # steps still to switch this long past to_deg + postroll_deg: the run went wrong
 END_STEPS_S = 10.0  # the step processes killed, CANCEL_SCHEDULE through the RIS link's retries
-MIN_DEVICE_CLOCK_S = 1.0  # device timing: the clock fit's history at least (20 TIME exchanges, not a guess)
 BURST_S = 0.05  # a FETC? about this often: the live display, the run files as they come
 MAX_BURST = 100  # readings per FETC? (50 ms at the default 0.5 ms aperture)
 
@@ -142,16 +141,11 @@ class Run:
                               f"the controller drives {info.rows} x {info.cols}, {info.bits} bit(s): give the "
                               f"chamber's [surface] in --config; nothing moved")
         plan = self.given_plan or spec.build_plan(self.cfg.surface)
-        if spec.timing is None:  # the default: what the controller can do
+        if spec.timing is None:  # the default: what the controller can do (device: its clock checked)
             self.spec = spec = replace(spec, timing="device" if self._can_book() else "host")
         if spec.timing == "device" and not self._can_book():
             raise ConfigError("session timing = \"device\": this RIS controller has no timed latch queue "
                               "(INFO capabilities); use timing = \"host\"; nothing moved")
-        if spec.timing == "device" and spec.clock_history_s < MIN_DEVICE_CLOCK_S:
-            raise ConfigError(f"session clock_history_s = {spec.clock_history_s:g}: device timing books in the "
-                              f"controller's clock, whose fit needs {MIN_DEVICE_CLOCK_S:g} s of history at least "
-                              f"(the default 20 s for the 50 us target); give more, or timing = \"host\"; "
-                              f"nothing moved")
         self._step_cpus = step_cpus(self.chamber.get("ris", {}))
         self._burst = max(1, min(MAX_BURST, round(BURST_S / spec.aperture_s)))  # FAST: a reading an aperture
         timeout_ms = self.inst.powermeter.timeout_ms

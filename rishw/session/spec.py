@@ -15,10 +15,12 @@ from importlib import resources
 from pathlib import Path
 
 from rishw import plans
+from rishw.drivers.clock_sync import MIN_BASELINE_US
 from rishw.drivers.ris import CLOCK_WINDOW_S
 from rishw.errors import ConfigError
 
 MAX_CLOCK_HISTORY_S = CLOCK_WINDOW_S - 5.0
+MIN_DEVICE_CLOCK_S = MIN_BASELINE_US / 1e6  # device timing: a shorter fit has no drift (40 ppm: 40 us a second)
 
 SYNCS = ("angle", "time")
 TIMINGS = ("device", "host")
@@ -71,6 +73,11 @@ class SessionSpec:
                               "constant speed when it reaches from_deg")
         number("postroll_deg", 0, 90)
         number("clock_history_s", 0, MAX_CLOCK_HISTORY_S)  # the fit keeps 60 s: more is never reached
+        if self.timing == "device" and self.clock_history_s < MIN_DEVICE_CLOCK_S:  # booked in the device's clock
+            raise ConfigError(f"session clock_history_s = {self.clock_history_s:g}: device timing books in the "
+                              f"controller's clock, whose fit needs {MIN_DEVICE_CLOCK_S:g} s of history at least "
+                              f"to know its drift (the default 20 s for the 50 us target); give more, or timing = "
+                              f"\"host\"; nothing moved")
         number("aperture_s", 1e-4, 1.0)
         for key in ("steps", "flips"):
             value = getattr(self, key)
