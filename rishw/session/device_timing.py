@@ -12,7 +12,8 @@ plan whose steps are closer than REBOOK_LEAD_S never rebooks, and is kept right 
 further ahead than HORIZON_S. A step predicted in the past is still booked, as soon as
 possible, and counted late; when several are (the bookings fell behind), they go in one
 booking, so the run rejoins the plan. LATCHED reports say when each latch ran; a booking whose
-instant has passed has left the device's queue before its report is read.
+instant has passed has left the device's queue before its report is read, and one whose report
+never came (lost on the line: it is not repeated) is learnt from STATUS and TABLE_CRC.
 """
 
 from __future__ import annotations
