@@ -10,6 +10,7 @@ import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 import pytest
@@ -345,6 +346,30 @@ def test_a_plain_canopen_master_drives_it(chamber):
         assert position / can["counts_per_deg"] == pytest.approx(backdoor.call("turntable")["reading_deg"], abs=1e-3)
     finally:
         network.disconnect()
+
+
+def test_a_move_is_waited_for_to_its_end_though_its_status_comes_after_its_position(chamber, monkeypatch):
+    """A SYNC's status (TPDO2) comes after its position (TPDO1): a move seen starting by its
+    position was judged by the status before it (target reached, no velocity), and
+    wait_until_stopped returned with the table turning (a loaded suite run, in the zeroing test
+    below, where after a homing the set-point acknowledge's bit 12 was homing attained's). Here
+    the statuses are held 0.1 s as the move starts, the last one read the one before the move."""
+    endpoints, backdoor = chamber
+    can = endpoints["turntable_can"]
+    on_status, flowing = Cia402Turntable._on_status, threading.Event()
+    flowing.set()
+    monkeypatch.setattr(Cia402Turntable, "_on_status",
+                        lambda self, pdo_map: (flowing.wait(1.0), on_status(self, pdo_map)))
+    with Cia402Turntable(can["channel_tcp"], node_id=can["node_id"], counts_per_deg=can["counts_per_deg"]) as tt:
+        target = round(tt.latest().angle_deg, 3) + 2.0
+        before = tt._statusword  # standing still: target reached
+        tt.move_to(target, 10.0)
+        flowing.clear()
+        tt._statusword, tt._velocity = before, 0.0  # the status read last is the one before the move
+        threading.Timer(0.1, flowing.set).start()
+        status = tt.wait_until_stopped(5)
+        assert not status.moving and not backdoor.call("turntable")["moving"]
+        assert backdoor.call("turntable")["position_deg"] == pytest.approx(target, abs=1e-6)
 
 
 def test_cia402_zeroing_and_gear_ratio(chamber):

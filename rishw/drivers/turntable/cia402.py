@@ -268,6 +268,23 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
             time.sleep(self.sync_period_s)
         self.log.info("turntable stopped", drive=self.name, angle_deg=round(self.latest().angle_deg, 4))
 
+    def wait_until_stopped(self, timeout: float = 60.0) -> TurntableStatus:
+        """Until STANDSTILL_SAMPLES statuses measured after this call stand still. Not the latest
+        status beside the latest position: the status of a SYNC comes in the TPDO after its
+        position, so a move just seen starting by its position was judged by the status before
+        it (target reached, no velocity) and said stopped, turning (a loaded suite run)."""
+        if not self.enable:  # read only: no stream of its own to judge by
+            return super().wait_until_stopped(timeout)
+        began, deadline = time.monotonic_ns(), time.monotonic() + timeout
+        while not self._stood_still_since(began):
+            if time.monotonic() > deadline:
+                raise TurntableError(f"{self.name}: still moving after {timeout:g} s")
+            status = self.status()  # the link, a fresh sample, a fault
+            if status.fault:
+                raise TurntableFault(f"{self.name}: drive fault: {status.fault}")
+            time.sleep(self.sync_period_s)
+        return self.status()
+
     def seen_standing_still(self, timeout_s: float) -> bool:
         """STANDSTILL_SAMPLES statuses in a row that stand still (`_stands_still`: no velocity, and
         no motion pending), measured after this call began, within timeout_s, from the stream or by SDO
