@@ -109,4 +109,4 @@ def test_a_restarted_clock_starts_a_new_history():
     after = [(h, late, d - restart_us) for h, late, d in pts[100:]]  # counts from 0 again
     assert history.add(after[0]) == "held"
     assert history.add(after[1]) == "restarted"
-    assert list(history.samples) == after[:2]
+    assert list(history.samples) == after[:2] and history.restarts == 1

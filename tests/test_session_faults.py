@@ -238,3 +238,26 @@ def test_a_step_process_killed_mid_run_ends_it_with_the_table_stopped(chamber):
     assert not backdoor.call("turntable")["moving"]
     ended = _the_run(runs)["summary"]["ended"]
     assert ended.startswith("fault: the step process on CPU") and "ended" in ended, ended
+
+
+@pytest.mark.parametrize("timing", ["device", "host"])
+def test_a_ris_controller_that_restarts_mid_run_ends_it_at_once(chamber, timing):
+    """A brown-out loses the surface's table and its queue (PROTOCOL.md 5). The run ends when the
+    restart is seen (the clock began again: the clock keeper's TIME, host timing's ACKs), not at
+    the table's end, and it says so."""
+    config, session, backdoor, runs = chamber
+    session.write_text(SESSION + f'timing = "{timing}"\n')
+    before = backdoor.call("latches")["count"]
+    proc = _start(config, session, runs)
+    _wait_turning(backdoor, proc)
+    deadline = time.monotonic() + 30
+    while backdoor.call("latches")["count"] < before + 3 and time.monotonic() < deadline:  # the start table, 2 steps
+        time.sleep(0.01)
+    backdoor.call("reset")
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2, err
+    assert "Traceback" not in err
+    assert not backdoor.call("turntable")["moving"]
+    assert backdoor.call("turntable")["position_deg"] < 10.0, "stopped at once, not at the run's end"
+    ended = _the_run(runs)["summary"]["ended"]
+    assert ended.startswith("fault: RIS controller") and "restarted" in ended and "brown-out" in ended, ended

@@ -112,6 +112,7 @@ class ClockHistory:
         self.window_ns = window_s * 1e9
         self.samples: deque[tuple[float, float, int]] = deque()
         self.held: tuple | None = None
+        self.restarts = 0  # the new histories begun: a run that sees one knows the device lost its state
 
     def add(self, sample: tuple[float, float, int]) -> str:
         """Returns what became of it: "added", "held" or "restarted"."""
@@ -121,6 +122,7 @@ class ClockHistory:
         elif self.held is not None and consistent(self.held, sample):
             outcome = "restarted"
             self.samples = deque([self.held, sample])
+            self.restarts += 1
         else:
             self.held = sample
             return "held"

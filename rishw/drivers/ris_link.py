@@ -218,6 +218,11 @@ class RisLink:
                               f"{self.timeout_for(data, len(todo)) * 1e3:.0f} ms; check power, the baud rate "
                               f"({self.baudrate}) and the cable")
 
+    def restarted(self, seen: str) -> RisStateError:
+        """The device restarted (PROTOCOL.md 5: a reset or a brown-out; table, staging and queue lost)."""
+        return RisStateError(f"RIS controller at {self.url} restarted ({seen}): a reset or a brown-out lost its "
+                             f"table and its timed latches; check its supply (`rishw ris status`: reset_cause)")
+
     def refused(self, what: str, reply: fp.Nak) -> RisNakError:
         return RisNakError(f"RIS controller at {self.url} refused {what}: {reply.meaning} "
                            f"(code 0x{reply.code:02x}, detail {reply.detail})", reply.code)

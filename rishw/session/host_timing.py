@@ -58,6 +58,8 @@ class HostTimedSteps(TimedSteps):
         self.ended_ns: int | None = None  # when the step processes were ended
         self.handed: dict[int, object] = {}  # seq -> step, handed over and not yet acknowledged
         self.written: dict[int, object] = {}  # seq -> step, reported written and not yet acknowledged
+        self.latest_ack_us = -1  # the device clock of the latest ACK: one before it is a restarted clock
+        self.restart: str | None = None  # how the restart was seen
         self._procs: list[subprocess.Popen] = []
         self._commands: list[int] = []  # each step process's command pipe
         self._replies = None
@@ -258,6 +260,14 @@ class HostTimedSteps(TimedSteps):
         self.written.pop(step.seq, None)
         if not hasattr(reply, "t_us"):
             raise RisError(f"step {step.index}: the controller refused its frame ({reply})")
+        if self.restart is not None:
+            return  # latched on a restarted device, at an instant of a clock the fit does not know
+        if reply.t_us < self.latest_ack_us:  # the clock keeper pauses: the ACKs tell
+            self.ris.table = None
+            self.restart = (f"step {step.index} acknowledged at {reply.t_us} us of its clock, an earlier step at "
+                            f"{self.latest_ack_us} us")
+            raise self.ris.restarted(self.restart)
+        self.latest_ack_us = reply.t_us
         step.latched_us = reply.t_us
         step.latched_ns = self.ris.clock.host_ns(reply.t_us)
         self.ris.table = self.run.plan.steps[step.plan_index].table  # acknowledged: the surface shows it

@@ -78,6 +78,7 @@ class Run:
         self._device_steps: DeviceTimedSteps | None = None
         self._failure_at_signal: Exception | None = None
         self._finishing = False  # the ending has begun: a signal no longer raises
+        self._ris_restarts = 0  # the RIS clock's restarts seen before the start table
 
     # ------------------------------------------------------------------ the whole run
     def execute(self) -> RunResult:
@@ -170,6 +171,7 @@ class Run:
         inst.keeper.wait_ready(history_s, history_s + 30.0,
                                on_wait=lambda s: self.progress(phase=f"clock fit: {s:.0f} of {history_s:g} s"))
         with inst.keeper.port_lock:
+            self._ris_restarts = inst.ris.clock_history.restarts  # one after this ends the run at once
             inst.ris.write_table(self.plan.start_table)
         log.info("start table written and verified", crc=f"0x{inst.ris.crc_of(self.plan.start_table):04x}")
         # from here to the run's end a lost RIS port is a fault at once, never reopened as the table
@@ -219,11 +221,14 @@ class Run:
         log.info("final table verified", crc=f"0x{crc:04x}")
 
     def check(self) -> None:
-        """Called by the step loops while steps remain: a dead link, a drive fault, a failed
-        acquisition, a table that stopped turning, turns at another speed than the run's or went
-        past the run's end ends the run at once, not when the steps time out. (And the steps
-        latched a moment ago go to disk.)"""
+        """Called by the step loops while steps remain: a dead link, a drive fault, a RIS controller
+        that restarted (its clock began again), a failed acquisition, a table that stopped turning,
+        turns at another speed than the run's or went past the run's end ends the run at once, not
+        when the steps time out. (And the steps latched a moment ago go to disk.)"""
         self._switches.write_ready()
+        if self.inst.ris.clock_history.restarts != self._ris_restarts:
+            self.inst.ris.table = None
+            raise self.inst.ris.restarted("its clock began again from 0")
         sample, name = self.turntable.latest(), self.turntable.name
         fault = self.turntable.fault()
         if fault:
