@@ -281,39 +281,40 @@ def test_a_switch_whose_write_was_never_reported_is_recorded_from_its_ack(chambe
     assert len(said) == 1 and said[0]["steps"] == sorted(unreported), said
 
 
-def test_a_host_timed_step_whose_frame_is_lost_on_the_line_ends_the_run_at_once(chamber, tmp_path, monkeypatch):
-    """Step 5's frame reaches the controller with a CRC error (dropped, unanswered): the steps
-    after it would write their rows on a table not the plan's. The run ends ACK_WAIT_S after its
-    reply was due, the table stopped, and says which step (before, it turned on to the table's end)."""
+@pytest.mark.parametrize("lost, said", [(5, r"not acknowledged though step 6 after them was"),
+                                         (15, r"written and not acknowledged 0.5 s after their replies were due")])
+def test_a_host_timed_step_whose_frame_is_lost_on_the_line_ends_the_run_at_once(chamber, tmp_path, monkeypatch,
+                                                                                lost, said):
+    """A step's frame reaches the controller with a CRC error (dropped, unanswered): the steps
+    after it would write their rows on a table not the plan's. The run ends when the next step
+    is acknowledged (the controller answers in order: the message says which), or, the last
+    step's, ACK_WAIT_S after its reply was due; the table stopped, and it says which step
+    (before, it turned on to the table's end)."""
     from rishw.drivers.ris import RisError
-    from rishw.session.host_timing import ACK_WAIT_S, HostTimedSteps
+    from rishw.session.host_timing import HostTimedSteps
 
     inst, backdoor = chamber
     start = HostTimedSteps.start
 
-    def garble_step_5(self):  # its CRC's last byte changed (never to the 0 delimiter), as by noise on the line
+    def garble(self):  # its CRC's last byte changed (never to the 0 delimiter), as by noise on the line
         start(self)
-        frame = self.prepared[5].frame
-        self.prepared[5] = dataclasses.replace(self.prepared[5], frame=frame[:-2] + bytes([frame[-2] % 255 + 1])
-                                               + frame[-1:])
+        frame = self.prepared[lost].frame
+        self.prepared[lost] = dataclasses.replace(self.prepared[lost], frame=frame[:-2] + bytes([frame[-2] % 255 + 1])
+                                                  + frame[-1:])
 
-    monkeypatch.setattr(HostTimedSteps, "start", garble_step_5)
+    monkeypatch.setattr(HostTimedSteps, "start", garble)
 
     crc_errors = backdoor.call("state")["counters"]["crc_errors"]
-    with pytest.raises(RisError, match=r"^steps \[5\] written and not acknowledged 0.5 s after their replies were "
-                                       r"due: a frame or its reply lost on the line"):
+    with pytest.raises(RisError, match=rf"^steps \[{lost}\] {said}: a frame or its reply lost on the line"):
         run(SessionSpec(name="t", timing="host", clock_history_s=HISTORY_S), config.load(None), inst, tmp_path)
     assert backdoor.call("state")["counters"]["crc_errors"] == crc_errors + 1, "the device dropped the frame"
     assert not backdoor.call("turntable")["moving"]
     (path,) = tmp_path.iterdir()
     on_disk = read_run(path)
     s = on_disk["summary"]
-    assert on_disk["finished"] and s["ended"].startswith("fault: steps [5] written and not acknowledged")
+    assert on_disk["finished"] and s["ended"].startswith(f"fault: steps [{lost}]")
     steps = s["steps_detail"]
-    assert steps[5]["write_ns"] is not None and steps[5]["latched_ns"] is None
-    # ended ACK_WAIT_S after the reply was due (8 steps of 62.5 ms), not at the table's end
-    assert steps[15]["write_ns"] is None and s["steps_latched"] <= 5 + ACK_WAIT_S / 0.0625 + 4
-
+    assert steps[lost]["write_ns"] is not None and steps[lost]["latched_ns"] is None
 
 def test_a_controller_without_the_timed_latch_queue_is_host_timed_by_default(tmp_path):
     """timing defaults to what INFO reports: device with the queue, host without it; device

@@ -60,6 +60,7 @@ class HostTimedSteps(TimedSteps):
         self.written: dict[int, object] = {}  # seq -> step, reported written and not yet acknowledged
         self.latest_ack_us = -1  # the device clock of the latest ACK: one before it is a restarted clock
         self.restart: str | None = None  # how the restart was seen
+        self.latest_acked = -1  # the latest step acknowledged: the ones before it not acknowledged were lost
         self._procs: list[subprocess.Popen] = []
         self._commands: list[int] = []  # each step process's command pipe
         self._replies = None
@@ -207,7 +208,14 @@ class HostTimedSteps(TimedSteps):
         """A frame lost on the line (the controller drops one with a CRC error unanswered) or its
         ACK lost: the step's switch is not known, and the steps after it write their rows on a
         table that may not be the plan's. The run ends at once, saying so (it went on to the
-        table's end before, and failed there). read_ns: when the port was last read empty."""
+        table's end before, and failed there): when a later step is acknowledged (the step
+        processes write in order, the controller answers in order), or, for the last ones written,
+        ACK_WAIT_S after the reply was due. read_ns: when the port was last read empty."""
+        skipped = sorted(s.index for s in self.handed.values() if s.index < self.latest_acked)
+        if skipped:
+            raise RisError(f"steps {skipped} not acknowledged though step {self.latest_acked} after them was: a "
+                           f"frame or its reply lost on the line; what the surface shows is not known, check the "
+                           f"RIS link")
         lost = sorted(s.index for s in self.written.values()
                       if read_ns - s.write_ns > (ACK_WAIT_S + self.ris.timeout_for(self.prepared[s.index].frame)) * 1e9)
         if lost:
@@ -268,6 +276,7 @@ class HostTimedSteps(TimedSteps):
                             f"{self.latest_ack_us} us")
             raise self.ris.restarted(self.restart)
         self.latest_ack_us = reply.t_us
+        self.latest_acked = max(self.latest_acked, step.index)
         step.latched_us = reply.t_us
         step.latched_ns = self.ris.clock.host_ns(reply.t_us)
         self.ris.table = self.run.plan.steps[step.plan_index].table  # acknowledged: the surface shows it
