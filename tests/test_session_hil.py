@@ -495,6 +495,41 @@ def test_a_latched_report_lost_on_the_way_is_learnt_from_status(chamber, tmp_pat
     assert backdoor.call("state")["queue_len"] == 0 and not backdoor.call("turntable")["moving"]
 
 
+def test_a_latched_report_lost_just_before_an_abort_is_learnt_as_the_run_ends(chamber, tmp_path, monkeypatch):
+    """Step 3's LATCHED report is lost and a SIGINT comes as step 5's is read, before STATUS was
+    asked for step 3 (UNREPORTED_S made long here): the ending asks it after the final cancel, so
+    every switch the surface made is in the run (before, step 3 was recorded as never latched)."""
+    from rishw.session import device_timing
+    from rishw.session.run import Run
+
+    inst, backdoor = chamber
+    monkeypatch.setattr(device_timing, "UNREPORTED_S", 60.0)
+    on_latched = Run.on_latched
+
+    def abort_at_step_5(self, step):
+        on_latched(self, step)
+        if step.index == 5:
+            os.kill(os.getpid(), signal.SIGINT)  # raised once the reports read with it are recorded
+
+    monkeypatch.setattr(Run, "on_latched", abort_at_step_5)
+    before = backdoor.call("latches")["count"]
+    backdoor.call("garble_latched", at=[3])  # the run's first LATCHED reports are its steps'
+    try:
+        with signals_raise(SIGNALS), pytest.raises(Interrupted):
+            _run(chamber, tmp_path, plan="row-by-row")
+    finally:
+        backdoor.call("garble_latched", at=[])
+    (path,) = tmp_path.iterdir()
+    on_disk = read_run(path)
+    assert on_disk["finished"] and on_disk["summary"]["ended"] == "aborted"
+    steps = on_disk["summary"]["steps_detail"]
+    switched = {e["seq"] for e in backdoor.call("latches", since=before)["latches"] if e["source"] == "schedule"}
+    assert switched == {st["seq"] for st in steps if st["latched_us"] is not None}, steps
+    assert steps[3]["reported"] is False and steps[3]["crc_ok"] is None, steps[3]
+    assert all(st["reported"] for st in steps[:6] if st["index"] != 3)
+    assert backdoor.call("state")["queue_len"] == 0 and not backdoor.call("turntable")["moving"]
+
+
 def test_device_timing_rejoins_the_plan_after_a_stall(chamber, tmp_path):
     """The session cannot reach the RIS port for longer than its queue of bookings covers (here
     the port held 1.2 s; a GIL-starved host does the same): the steps due meanwhile are late, and

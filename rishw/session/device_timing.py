@@ -118,7 +118,7 @@ class DeviceTimedSteps(TimedSteps):
                 now = time.monotonic_ns()
                 self._book(self.window(line, now), now, queue_room)
             self._collect()
-            self._settle_unreported()
+            self.settle_unreported()
             time.sleep(LOOP_S)
 
     def _pending(self) -> list:
@@ -260,18 +260,19 @@ class DeviceTimedSteps(TimedSteps):
             while events:
                 self._latched(events.popleft())
 
-    def _settle_unreported(self) -> None:
+    def settle_unreported(self, ending: bool = False) -> None:
         """LATCHED is sent once (PROTOCOL.md 5): a report lost on the way (a CRC error) left its
         step waiting, and the run failed at its end though the surface had switched. A booking
-        UNREPORTED_S past its instant with no report is asked of STATUS: at or before its
-        last_latch_us, it ran (the queue runs in time order). Its latch instant is its booking's
-        (a timer compare strobes it), and TABLE_CRC, read after the STATUS, checks its table where
-        it was the latest latch and none came between. The driver's table takes its rows, or is
-        forgotten where their order is not known (a later latch reported first)."""
+        UNREPORTED_S past its instant with no report (`ending`: any, after the final cancel) is
+        asked of STATUS: at or before its last_latch_us, it ran (the queue runs in time order).
+        Its latch instant is its booking's (a timer compare strobes it), and TABLE_CRC, read after
+        the STATUS, checks its table where it was the latest latch and none came between. The
+        driver's table takes its rows, or is forgotten where their order is not known (a later
+        latch reported first)."""
         now = time.monotonic_ns()
-        if now < self.next_status_ns:
+        if now < self.next_status_ns and not ending:
             return
-        lost = [s for s in self._pending() if s.scheduled_ns < now - UNREPORTED_S * 1e9]
+        lost = [s for s in self._pending() if ending or s.scheduled_ns < now - UNREPORTED_S * 1e9]
         if not lost:
             return
         self.next_status_ns = now + int(UNREPORTED_S * 1e9)

@@ -325,7 +325,8 @@ class Run:
             return self._record(ended, sink)
 
     def _end_steps(self) -> None:
-        """The step processes ended and the timed latches still booked cancelled."""
+        """The step processes ended, the timed latches still booked cancelled, and what was booked
+        and not reported settled by STATUS (a LATCHED report lost just before the end)."""
         try:
             if self._host_steps is not None:
                 with self.inst.keeper.port_lock:  # it reads the last ACKs
@@ -337,6 +338,12 @@ class Run:
                         self._device_steps.collect_locked()
         except Exception as exc:  # noqa: BLE001 - said in the run's log, whatever it is
             log.error("pending timed latches not cancelled", error=str(exc))
+            return
+        if self._device_steps is not None:  # a report lost just before the end: STATUS says if it ran
+            try:
+                self._device_steps.settle_unreported(ending=True)
+            except Exception as exc:  # noqa: BLE001
+                log.error("steps booked and not reported not settled by STATUS", error=str(exc))
 
     def _record(self, ended: str, sink) -> RunResult:
         had_error = self._acq_error
