@@ -16,6 +16,7 @@ import time
 import pytest
 
 from emulator_process import emulator
+from rishw import logs
 from rishw.drivers.turntable import TurntableError, TurntableFault, TurntableLimitError
 from rishw.drivers.turntable.ascii_positioner import AsciiPositioner
 from rishw.drivers.turntable.base import STILL_CHECK_S
@@ -370,6 +371,45 @@ def test_a_move_is_waited_for_to_its_end_though_its_status_comes_after_its_posit
         status = tt.wait_until_stopped(5)
         assert not status.moving and not backdoor.call("turntable")["moving"]
         assert backdoor.call("turntable")["position_deg"] == pytest.approx(target, abs=1e-6)
+
+
+def test_a_set_point_reaches_a_drive_that_takes_its_controlword_once_a_cycle(chamber, monkeypatch):
+    """A real drive takes its controlword once a cycle (here 50 ms): a new set-point raised and
+    cleared between two is no edge. After a homing the stream's statusword has bit 12 set (homing
+    attained), here kept as the move starts (the statuses dropped for 0.4 s, less than the
+    stream's stale_after_s): the handshake reads the set-point acknowledge by SDO after the
+    edge, so the move starts at the first trigger (before, the stale bit 12 cleared the edge at
+    once: no move, a second trigger, the same, and an error)."""
+    endpoints, backdoor = chamber
+    can = endpoints["turntable_can"]
+    on_status, dropping = Cia402Turntable._on_status, threading.Event()
+    monkeypatch.setattr(Cia402Turntable, "_on_status",
+                        lambda self, pdo_map: None if dropping.is_set() else on_status(self, pdo_map))
+    said = []
+    logs.ensure_sinks_fed()
+    logs.add_sink(said.append)
+    try:
+        with Cia402Turntable(can["channel_tcp"], node_id=can["node_id"], counts_per_deg=can["counts_per_deg"]) as tt:
+            here = round(tt.latest().angle_deg, 3)
+            tt.set_position(here)  # homing method 35
+            deadline = time.monotonic() + 2
+            while not tt._statusword & 0x1000:  # the stream shows the homing's bit 12, homing attained
+                assert time.monotonic() < deadline, hex(tt._statusword)
+                time.sleep(0.01)
+            true_start = backdoor.call("turntable")["position_deg"]
+            backdoor.call("drive_cycle", seconds=0.05)
+            dropping.set()
+            threading.Timer(0.4, dropping.clear).start()
+            tt.move_to(here + 1.0, 10.0)
+            backdoor.call("drive_cycle", seconds=0)
+            tt.wait_until_stopped(5)
+            moved = backdoor.call("turntable")["position_deg"] - true_start
+            assert moved == pytest.approx(1.0, abs=2 / can["counts_per_deg"])
+    finally:
+        dropping.clear()
+        backdoor.call("drive_cycle", seconds=0)
+        logs.remove_sink(said.append)
+    assert not [e for e in said if e.get("event") == "turntable did not start, triggering again"]
 
 
 def test_cia402_zeroing_and_gear_ratio(chamber):

@@ -265,6 +265,11 @@ class Chamber:
             return {"state": d.state, "mode": d.mode, "error_code": d.error_code, "nmt": d.node.nmt.state,
                     "consumer": d._consumer, "syncs": d.sync_count, "heartbeat_max_gap_ms": d.heartbeat_max_gap_ns / 1e6}
 
+        def drive_cycle(seconds: float = 0.0) -> dict:
+            """The drive takes its controlword once every `seconds` (0: each write as it comes)."""
+            self.drive.set_controlword_cycle(float(seconds))
+            return {"ok": True}
+
         def drive_objects() -> dict:
             """Every object the drive holds, its 402 state, NMT state and SYNCs: what a read-only
             command must leave as it found it."""
@@ -313,7 +318,7 @@ class Chamber:
                 "drop_acks": drop_replies, "busy": busy, "queue_full": queue_full, "garble_latched": garble_latched,
                 "delay": delay, "unplug": unplug, "plug": plug, "reset": reset,
                 "turntable": turntable, "turntable_fault": turntable_fault, "turntable_drag": turntable_drag,
-                "can_faults": can_faults, "drive": drive,
+                "can_faults": can_faults, "drive": drive, "drive_cycle": drive_cycle,
                 "can_unplug": can_unplug, "can_plug": can_plug, "positioner_fault": positioner_fault, "drive_objects": drive_objects,
                 "drive_samples": drive_samples, "angles": angles,
                 "powermeter": powermeter, "powermeter_disconnect": powermeter_disconnect,

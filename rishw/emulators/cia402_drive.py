@@ -49,7 +49,9 @@ class Cia402Drive:
         self.lock = threading.RLock()
         self.state = "SWITCH ON DISABLED"
         self.mode = 0
-        self.controlword = 0
+        self.controlword = 0  # as the 402 state machine last took it
+        self.controlword_cycle_s = 0.0  # > 0: taken once a cycle, the latest written (a real drive's way)
+        self._controlword_written: int | None = None  # written since the last cycle
         self.error_code = 0
         self.homed = False
         self.sync_count = 0
@@ -110,10 +112,19 @@ class Cia402Drive:
         self.heartbeat_seen_ns = now
 
     def _watchdog(self) -> None:
-        """Heartbeat consumer, every 5 ms (a drive's supervision cycle)."""
+        """Heartbeat consumer, every 5 ms (a drive's supervision cycle), and, with
+        controlword_cycle_s, the controlword taken at each cycle: only the latest written counts,
+        so a bit raised and cleared between two cycles is no edge, as on a real drive."""
+        next_cycle = 0.0
         while self._running:
             time.sleep(0.005)
             with self.lock:
+                now = time.monotonic()
+                if now >= next_cycle:
+                    next_cycle = now + self.controlword_cycle_s
+                    if self._controlword_written is not None:
+                        written, self._controlword_written = self._controlword_written, None
+                        self._controlword(written)
                 consumer, seen = self._consumer, self.heartbeat_seen_ns
                 if consumer and seen is not None and time.monotonic_ns() - seen > consumer[1] * 1_000_000:
                     self.heartbeat_max_gap_ns = max(self.heartbeat_max_gap_ns, time.monotonic_ns() - seen)
@@ -144,6 +155,13 @@ class Cia402Drive:
             self.node.emcy.send(code, register=0x01)
         except Exception:  # an EMCY that cannot be sent must not hide the fault itself
             pass
+
+    def set_controlword_cycle(self, seconds: float) -> None:
+        with self.lock:
+            self.controlword_cycle_s = seconds
+            if not seconds and self._controlword_written is not None:  # what was written is taken now
+                written, self._controlword_written = self._controlword_written, None
+                self._controlword(written)
 
     # ------------------------------------------------------------------ 402 state machine
     def _controlword(self, cw: int) -> None:
@@ -260,7 +278,11 @@ class Cia402Drive:
     def _on_write(self, index: int, subindex: int, od, data: bytes) -> None:
         value = od.decode_raw(data)
         if index == p.CONTROLWORD:
-            self._controlword(value)
+            with self.lock:
+                if self.controlword_cycle_s:
+                    self._controlword_written = value
+                else:
+                    self._controlword(value)
         elif index == p.MODES_OF_OPERATION:
             if value not in (p.MODE_PROFILE_POSITION, p.MODE_PROFILE_VELOCITY, p.MODE_HOMING):
                 raise SdoAbortedError(ABORT_RANGE)

@@ -178,13 +178,18 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
         raise TurntableError(f"{self.name}: set-points do not read back as written ({wrong}); check the CAN link")
 
     def _trigger(self, started) -> None:
-        """Controlword new set-point; confirmed by the drive starting (or being at the target)."""
+        """A new set-point by the handshake of CiA 402: bit 4 cleared and the set-point acknowledge
+        (statusword bit 12) seen low, bit 4 raised and the acknowledge seen high, bit 4 cleared.
+        A drive takes its controlword once a cycle, so a bit raised and cleared before it looked
+        is no edge; and bit 12 is read by SDO, after the write: the stream's statusword may be
+        from before it (after a homing its bit 12 is homing attained's). Confirmed by the drive
+        starting (or being at the target)."""
         for attempt in range(2):
-            self._set(p.CONTROLWORD, 0x0F)
-            self._set(p.CONTROLWORD, 0x0F | p.CW_NEW_SET_POINT | p.CW_CHANGE_IMMEDIATELY)
             deadline = time.monotonic() + max(0.3, 5 * self.sync_period_s)
-            while not self._statusword & p.SW_SET_POINT_ACK and time.monotonic() < deadline:
-                time.sleep(self.sync_period_s / 2)  # the drive saw the edge (set-point acknowledge)
+            self._set(p.CONTROLWORD, 0x0F)
+            self._await_set_point_ack(False, deadline)  # ready for a new set-point
+            self._set(p.CONTROLWORD, 0x0F | p.CW_NEW_SET_POINT | p.CW_CHANGE_IMMEDIATELY)
+            self._await_set_point_ack(True, deadline)  # the drive took it
             self._set(p.CONTROLWORD, 0x0F)
             while time.monotonic() < deadline:
                 if started():
@@ -195,6 +200,12 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
                 raise TurntableError(f"{self.name}: the drive left Operation Enabled ({state}) instead of moving")
             self.log.warning("turntable did not start, triggering again", drive=self.name)
         raise TurntableError(f"{self.name}: the drive did not start the move; check the CAN link")
+
+    def _await_set_point_ack(self, high: bool, deadline: float) -> None:
+        """Until the drive's set-point acknowledge reads `high` by SDO, or the deadline (the move's
+        start decides then)."""
+        while bool(self._get(p.STATUSWORD) & p.SW_SET_POINT_ACK) != high and time.monotonic() < deadline:
+            time.sleep(self.sync_period_s / 4)
 
     def move_to(self, angle_deg: float, speed_deg_s: float | None = None) -> None:
         angle = self.check_angle(angle_deg)
