@@ -281,7 +281,7 @@ def test_a_switch_whose_write_was_never_reported_is_recorded_from_its_ack(chambe
     assert len(said) == 1 and said[0]["steps"] == sorted(unreported), said
 
 
-@pytest.mark.parametrize("lost, said", [(5, r"not acknowledged though step 6 after them was"),
+@pytest.mark.parametrize("lost, said", [(5, r"not acknowledged though step \d+ after them was"),
                                          (15, r"written and not acknowledged 0.5 s after their replies were due")])
 def test_a_host_timed_step_whose_frame_is_lost_on_the_line_ends_the_run_at_once(chamber, tmp_path, monkeypatch,
                                                                                 lost, said):
@@ -306,7 +306,9 @@ def test_a_host_timed_step_whose_frame_is_lost_on_the_line_ends_the_run_at_once(
 
     crc_errors = backdoor.call("state")["counters"]["crc_errors"]
     with pytest.raises(RisError, match=rf"^steps \[{lost}\] {said}: a frame or its reply lost on the line"):
-        run(SessionSpec(name="t", timing="host", clock_history_s=HISTORY_S), config.load(None), inst, tmp_path)
+        # a longer post-roll: the last step's 0.5 s would end near the overrun check's angle
+        run(SessionSpec(name="t", timing="host", clock_history_s=HISTORY_S, postroll_deg=5.0), config.load(None),
+            inst, tmp_path)
     assert backdoor.call("state")["counters"]["crc_errors"] == crc_errors + 1, "the device dropped the frame"
     assert not backdoor.call("turntable")["moving"]
     (path,) = tmp_path.iterdir()
@@ -337,6 +339,34 @@ def test_a_controller_without_the_timed_latch_queue_is_host_timed_by_default(tmp
     assert len(latches) >= 16 and not any(e["source"] == "schedule" for e in latches)
     events = read_run(result.path)["streams"]["events"]
     assert not any(e.get("level") == "error" for e in events), [e for e in events if e.get("level") == "error"]
+
+
+def test_a_controller_that_restarts_as_the_run_is_prepared_ends_it_before_anything_moves(tmp_path, monkeypatch):
+    """A brown-out while the run waits for the clock fit: the start table may be the old
+    clock's, the fit two readings of the new; the run ends after the start table, nothing
+    moved, and says why (restarts from then on end it mid-run: tests/test_session_faults.py)."""
+    from rishw.drivers.ris import RisStateError
+
+    with emulator() as (ep, _), BackdoorClient(ep["backdoor"]) as backdoor:
+        with connect(sections_from_endpoints(ep)) as inst:
+            wait_ready, restarts = inst.keeper.wait_ready, inst.ris.clock_history.restarts
+
+            def brown_out_first(*args, **kwargs):
+                backdoor.call("reset")
+                deadline = time.monotonic() + 10
+                while inst.ris.clock_history.restarts == restarts:  # seen by the clock keeper
+                    assert time.monotonic() < deadline, "the clock keeper never saw the restart"
+                    time.sleep(0.01)
+                return wait_ready(*args, **kwargs)
+
+            monkeypatch.setattr(inst.keeper, "wait_ready", brown_out_first)
+            at_deg = backdoor.call("turntable")["position_deg"]
+            with pytest.raises(RisStateError, match=r"restarted \(its clock began again as the run was prepared; "
+                                                    r"nothing moved\): a reset or a brown-out"):
+                run(SessionSpec(name="t", clock_history_s=2.0), config.load(None), inst, tmp_path)
+            assert backdoor.call("turntable")["position_deg"] == at_deg and inst.ris.table is None
+    (path,) = tmp_path.iterdir()
+    assert read_run(path)["summary"]["ended"].startswith("fault: RIS controller")
 
 
 def test_a_run_on_the_serial_positioner_switches_on_its_angles(tmp_path):

@@ -373,13 +373,15 @@ def test_a_move_is_waited_for_to_its_end_though_its_status_comes_after_its_posit
         assert backdoor.call("turntable")["position_deg"] == pytest.approx(target, abs=1e-6)
 
 
-def test_a_set_point_reaches_a_drive_that_takes_its_controlword_once_a_cycle(chamber, monkeypatch):
-    """A real drive takes its controlword once a cycle (here 50 ms): a new set-point raised and
-    cleared between two is no edge. After a homing the stream's statusword has bit 12 set (homing
-    attained), here kept as the move starts (the statuses dropped for 0.4 s, less than the
-    stream's stale_after_s): the handshake reads the set-point acknowledge by SDO after the
-    edge, so the move starts at the first trigger (before, the stale bit 12 cleared the edge at
-    once: no move, a second trigger, the same, and an error)."""
+def test_set_points_reach_a_drive_that_takes_its_controlword_once_a_cycle(chamber, monkeypatch):
+    """A real drive takes its controlword and its mode once a cycle (here 50 ms): a bit raised and
+    cleared between two is no edge, and a set-point given before the mode changed is the old
+    mode's. After a homing the stream's statusword has bit 12 set (homing attained), here kept
+    as the move starts (the statuses dropped for 0.4 s, less than the stream's stale_after_s):
+    the handshake reads the set-point acknowledge by SDO after the edge, so the move starts at
+    the first trigger (before, the stale bit 12 cleared the edge at once: no move, a second
+    trigger, the same, and an error). A homing holds its edge until the position shows it: in
+    homing mode already, homing attained is high from the homing before."""
     endpoints, backdoor = chamber
     can = endpoints["turntable_can"]
     on_status, dropping = Cia402Turntable._on_status, threading.Event()
@@ -390,6 +392,7 @@ def test_a_set_point_reaches_a_drive_that_takes_its_controlword_once_a_cycle(cha
     logs.add_sink(said.append)
     try:
         with Cia402Turntable(can["channel_tcp"], node_id=can["node_id"], counts_per_deg=can["counts_per_deg"]) as tt:
+            backdoor.call("drive_cycle", seconds=0.05)
             here = round(tt.latest().angle_deg, 3)
             tt.set_position(here)  # homing method 35
             deadline = time.monotonic() + 2
@@ -397,14 +400,16 @@ def test_a_set_point_reaches_a_drive_that_takes_its_controlword_once_a_cycle(cha
                 assert time.monotonic() < deadline, hex(tt._statusword)
                 time.sleep(0.01)
             true_start = backdoor.call("turntable")["position_deg"]
-            backdoor.call("drive_cycle", seconds=0.05)
             dropping.set()
             threading.Timer(0.4, dropping.clear).start()
             tt.move_to(here + 1.0, 10.0)
-            backdoor.call("drive_cycle", seconds=0)
             tt.wait_until_stopped(5)
-            moved = backdoor.call("turntable")["position_deg"] - true_start
-            assert moved == pytest.approx(1.0, abs=2 / can["counts_per_deg"])
+            true_end = backdoor.call("turntable")["position_deg"]
+            assert true_end - true_start == pytest.approx(1.0, abs=2 / can["counts_per_deg"])
+            for label in (2.5, 4.0):  # the second in homing mode already, homing attained high
+                tt.set_position(label)
+                assert tt.latest().angle_deg == pytest.approx(label, abs=2 / can["counts_per_deg"])
+            assert backdoor.call("turntable")["position_deg"] == pytest.approx(true_end, abs=1e-9), "no motion"
     finally:
         dropping.clear()
         backdoor.call("drive_cycle", seconds=0)

@@ -52,6 +52,7 @@ class Cia402Drive:
         self.controlword = 0  # as the 402 state machine last took it
         self.controlword_cycle_s = 0.0  # > 0: taken once a cycle, the latest written (a real drive's way)
         self._controlword_written: int | None = None  # written since the last cycle
+        self._mode_written: int | None = None  # the same for the mode of operation (0x6060)
         self.error_code = 0
         self.homed = False
         self.sync_count = 0
@@ -113,8 +114,9 @@ class Cia402Drive:
 
     def _watchdog(self) -> None:
         """Heartbeat consumer, every 5 ms (a drive's supervision cycle), and, with
-        controlword_cycle_s, the controlword taken at each cycle: only the latest written counts,
-        so a bit raised and cleared between two cycles is no edge, as on a real drive."""
+        controlword_cycle_s, the controlword and the mode taken at each cycle: only the latest
+        written counts, so a bit raised and cleared between two cycles is no edge, as on a real
+        drive."""
         next_cycle = 0.0
         while self._running:
             time.sleep(0.005)
@@ -122,9 +124,7 @@ class Cia402Drive:
                 now = time.monotonic()
                 if now >= next_cycle:
                     next_cycle = now + self.controlword_cycle_s
-                    if self._controlword_written is not None:
-                        written, self._controlword_written = self._controlword_written, None
-                        self._controlword(written)
+                    self._take_written()
                 consumer, seen = self._consumer, self.heartbeat_seen_ns
                 if consumer and seen is not None and time.monotonic_ns() - seen > consumer[1] * 1_000_000:
                     self.heartbeat_max_gap_ns = max(self.heartbeat_max_gap_ns, time.monotonic_ns() - seen)
@@ -159,9 +159,17 @@ class Cia402Drive:
     def set_controlword_cycle(self, seconds: float) -> None:
         with self.lock:
             self.controlword_cycle_s = seconds
-            if not seconds and self._controlword_written is not None:  # what was written is taken now
-                written, self._controlword_written = self._controlword_written, None
-                self._controlword(written)
+            if not seconds:
+                self._take_written()  # what was written is taken now
+
+    def _take_written(self) -> None:
+        """The cycle's look at what was written since the last: the mode, then the controlword."""
+        if self._mode_written is not None:
+            mode, self._mode_written = self._mode_written, None
+            self._take_mode(mode)
+        if self._controlword_written is not None:
+            written, self._controlword_written = self._controlword_written, None
+            self._controlword(written)
 
     # ------------------------------------------------------------------ 402 state machine
     def _controlword(self, cw: int) -> None:
@@ -205,6 +213,14 @@ class Cia402Drive:
                 self._home()
             elif self.mode == p.MODE_PROFILE_VELOCITY:  # PV follows 0x60FF whenever enabled and not halted
                 self._start_velocity()
+
+    def _take_mode(self, mode: int) -> None:
+        """A mode of operation taken (0x6061 shows it from now)."""
+        if self.mode != mode and self.state == "OPERATION ENABLED":
+            self.axis.stop()
+        self.mode = mode
+        if mode == p.MODE_PROFILE_VELOCITY and self.state == "OPERATION ENABLED" and not self.controlword & p.CW_HALT:
+            self._start_velocity()
 
     def _start_position_move(self) -> None:
         target = self._get(p.TARGET_POSITION) / self.counts_per_deg
@@ -287,12 +303,10 @@ class Cia402Drive:
             if value not in (p.MODE_PROFILE_POSITION, p.MODE_PROFILE_VELOCITY, p.MODE_HOMING):
                 raise SdoAbortedError(ABORT_RANGE)
             with self.lock:
-                if self.mode != value and self.state == "OPERATION ENABLED":
-                    self.axis.stop()
-                self.mode = value
-                if value == p.MODE_PROFILE_VELOCITY and self.state == "OPERATION ENABLED" \
-                        and not self.controlword & p.CW_HALT:
-                    self._start_velocity()
+                if self.controlword_cycle_s:
+                    self._mode_written = value
+                else:
+                    self._take_mode(value)
         elif index == p.TARGET_POSITION:
             lo, hi = self._get(p.SOFTWARE_LIMITS, 1), self._get(p.SOFTWARE_LIMITS, 2)
             if not lo <= value <= hi:

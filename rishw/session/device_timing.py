@@ -106,6 +106,7 @@ class DeviceTimedSteps(TimedSteps):
         self.refused = 0  # QUEUE_FULL refusals in a row
         self.next_status_ns = 0  # the next STATUS for reports not come, not before then
         self.latest_reported_us = -1  # the device instant of the latest latch reported
+        self.unconfirmed: set[int] = set()  # bookings sent whose ACK was never read (a window cut short)
 
     def execute(self, deadline_s: float) -> None:
         """Until every step has latched; an error if one has not by deadline_s (monotonic)."""
@@ -214,6 +215,7 @@ class DeviceTimedSteps(TimedSteps):
                 for (batch, _, _), t, (t_us, _), seq in zip(bookings, at_ns, requests, self.ris.window):
                     if seq is not None:
                         self._booked(batch, seq, t, t_us)
+                        self.unconfirmed.add(seq)  # sent, its reply not read: STATUS cannot say it ran
                 raise
         taken = [isinstance(r, fp.Ack) for r in replies]
         if all(taken):
@@ -267,8 +269,9 @@ class DeviceTimedSteps(TimedSteps):
         asked of STATUS: at or before its last_latch_us, it ran (the queue runs in time order).
         Its latch instant is its booking's (a timer compare strobes it), and TABLE_CRC, read after
         the STATUS, checks its table where it was the latest latch and none came between. The
-        driver's table takes its rows, or is forgotten where their order is not known (a later
-        latch reported first)."""
+        driver's table takes its rows (mid-run; after the cancel it has forgotten the bookings),
+        or is forgotten where it differs from the CRC. A booking whose ACK was never read may
+        have been dropped or refused: it is not inferred."""
         now = time.monotonic_ns()
         if now < self.next_status_ns and not ending:
             return
@@ -282,7 +285,8 @@ class DeviceTimedSteps(TimedSteps):
             self.collect_locked()  # the reports that came before the replies: what latched up to the CRC
         if last_us == fp.NO_TIME:
             return
-        ran = {s.seq: s.scheduled_us for s in lost if s.latched_us is None and s.scheduled_us <= last_us}
+        ran = {s.seq: s.scheduled_us for s in lost
+               if s.latched_us is None and s.scheduled_us <= last_us and s.seq not in self.unconfirmed}
         ran = sorted(ran.items(), key=lambda item: item[1])
         for seq, t_us in ran:
             latest = t_us == last_us and self.latest_reported_us < last_us  # and nothing latched since

@@ -58,7 +58,7 @@ class HostTimedSteps(TimedSteps):
         self.ended_ns: int | None = None  # when the step processes were ended
         self.handed: dict[int, object] = {}  # seq -> step, handed over and not yet acknowledged
         self.written: dict[int, object] = {}  # seq -> step, reported written and not yet acknowledged
-        self.latest_ack_us = -1  # the device clock of the latest ACK: one before it is a restarted clock
+        self.latest_ack_us = -1  # the device clock of the latest ACK or TIME: an ACK before it is a restart
         self.restart: str | None = None  # how the restart was seen
         self.latest_acked = -1  # the latest step acknowledged: the ones before it not acknowledged were lost
         self._procs: list[subprocess.Popen] = []
@@ -82,6 +82,9 @@ class HostTimedSteps(TimedSteps):
 
     def execute(self, deadline_s: float) -> None:
         with self.lock:
+            # the clock keeper pauses from here: an ACK earlier than its last reading is a restart
+            samples = self.ris.clock_history.samples
+            self.latest_ack_us = samples[-1][2] if samples else -1
             try:
                 self._steps(deadline_s)
                 self._send({"end": True})

@@ -78,7 +78,7 @@ class Run:
         self._device_steps: DeviceTimedSteps | None = None
         self._failure_at_signal: Exception | None = None
         self._finishing = False  # the ending has begun: a signal no longer raises
-        self._ris_restarts = 0  # the RIS clock's restarts seen before the start table
+        self._ris_restarts = 0  # the RIS clock's restarts seen before the run was prepared
 
     # ------------------------------------------------------------------ the whole run
     def execute(self) -> RunResult:
@@ -166,13 +166,16 @@ class Run:
         spec, inst = self.spec, self.inst
         # device timing books in the device's clock; host timing only reads latch instants in it
         history_s = spec.clock_history_s if spec.timing == "device" else min(spec.clock_history_s, 1.0)
+        self._ris_restarts = inst.ris.clock_history.restarts  # one from here on ends the run
         if inst.keeper.history_s < history_s:
             log.info("waiting for the RIS clock fit", history_s=round(inst.keeper.history_s, 1), needed_s=history_s)
         inst.keeper.wait_ready(history_s, history_s + 30.0,
                                on_wait=lambda s: self.progress(phase=f"clock fit: {s:.0f} of {history_s:g} s"))
         with inst.keeper.port_lock:
-            self._ris_restarts = inst.ris.clock_history.restarts  # one after this ends the run at once
             inst.ris.write_table(self.plan.start_table)
+        if inst.ris.clock_history.restarts != self._ris_restarts:  # its fit, its table may be from before
+            inst.ris.table = None
+            raise inst.ris.restarted("its clock began again as the run was prepared; nothing moved")
         log.info("start table written and verified", crc=f"0x{inst.ris.crc_of(self.plan.start_table):04x}")
         # from here to the run's end a lost RIS port is a fault at once, never reopened as the table
         # turns (nor under the step processes, which hold the port's descriptor)

@@ -33,6 +33,7 @@ from rishw.realtime.can_link import LinkBus
 
 STANDSTILL_SAMPLES = 3  # consecutive statuses that stand still: stopped
 AT_LIMIT_DEG = 0.01  # this close to a soft limit, a jog outward is refused (a braked stop lands about there)
+SET_POINT_ACK_S = 1.0  # the drive acknowledges a set-point within this (a cycle, and SDO round trips on a busy host)
 # canopen logs every SDO retry and abort; the driver reports what they mean, once
 for _name in ("canopen", "canopen.sdo.client", "canopen.profiles.p402"):
     logging.getLogger(_name).setLevel(logging.CRITICAL)
@@ -162,8 +163,18 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
             self._enable()
 
     def _set_mode(self, mode: int) -> None:
-        if self._get(p.MODES_OF_OPERATION) != mode:
-            self._write_verified({p.MODES_OF_OPERATION: mode})
+        """The mode of operation, written and waited for in its display (0x6061): a drive changes
+        mode at its cycle, and a set-point's edge in the old mode would be that mode's (in homing
+        mode, a homing)."""
+        if self._get(p.MODES_DISPLAY) == mode:
+            return
+        self._write_verified({p.MODES_OF_OPERATION: mode})
+        deadline = time.monotonic() + 1.0
+        while (shown := self._get(p.MODES_DISPLAY)) != mode:
+            if time.monotonic() > deadline:
+                raise TurntableError(f"{self.name}: the drive shows mode {shown}, not {mode}, 1 s after it was "
+                                     f"written (0x6061); check the drive")
+            time.sleep(self.sync_period_s / 4)
 
     def _write_verified(self, values: dict[int, int]) -> None:
         """Write set-points and read them back: slcan's serial link has no CRC of its own, so a
@@ -185,12 +196,12 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
         from before it (after a homing its bit 12 is homing attained's). Confirmed by the drive
         starting (or being at the target)."""
         for attempt in range(2):
-            deadline = time.monotonic() + max(0.3, 5 * self.sync_period_s)
             self._set(p.CONTROLWORD, 0x0F)
-            self._await_set_point_ack(False, deadline)  # ready for a new set-point
+            self._await_set_point_ack(False)  # ready for a new set-point
             self._set(p.CONTROLWORD, 0x0F | p.CW_NEW_SET_POINT | p.CW_CHANGE_IMMEDIATELY)
-            self._await_set_point_ack(True, deadline)  # the drive took it
+            self._await_set_point_ack(True)  # the drive took it
             self._set(p.CONTROLWORD, 0x0F)
+            deadline = time.monotonic() + max(0.3, 5 * self.sync_period_s)
             while time.monotonic() < deadline:
                 if started():
                     return
@@ -201,9 +212,10 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
             self.log.warning("turntable did not start, triggering again", drive=self.name)
         raise TurntableError(f"{self.name}: the drive did not start the move; check the CAN link")
 
-    def _await_set_point_ack(self, high: bool, deadline: float) -> None:
-        """Until the drive's set-point acknowledge reads `high` by SDO, or the deadline (the move's
-        start decides then)."""
+    def _await_set_point_ack(self, high: bool) -> None:
+        """Until the drive's set-point acknowledge reads `high` by SDO, or SET_POINT_ACK_S (the
+        move's start decides then)."""
+        deadline = time.monotonic() + SET_POINT_ACK_S
         while bool(self._get(p.STATUSWORD) & p.SW_SET_POINT_ACK) != high and time.monotonic() < deadline:
             time.sleep(self.sync_period_s / 4)
 
@@ -365,15 +377,23 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
             raise TurntableError(f"{self.name}: zeroing needs the table standing still; stop it first")
 
         def go():
-            self._write_verified({p.MODES_OF_OPERATION: p.MODE_HOMING, p.HOMING_METHOD: p.HOMING_ON_CURRENT_POSITION,
-                                  p.HOME_OFFSET: round(angle_deg * self.counts_per_deg)})
+            home = round(angle_deg * self.counts_per_deg)
+            # bit 4 low first: a drive in homing mode shows no sign of having taken it, but it
+            # shows a change of mode, taken at the same cycle; so into homing mode from another
             self._set(p.CONTROLWORD, 0x0F)
+            if self._get(p.MODES_DISPLAY) == p.MODE_HOMING:
+                self._set_mode(p.MODE_PROFILE_POSITION)
+            self._set_mode(p.MODE_HOMING)
+            self._write_verified({p.HOMING_METHOD: p.HOMING_ON_CURRENT_POSITION, p.HOME_OFFSET: home})
             self._set(p.CONTROLWORD, 0x0F | p.CW_NEW_SET_POINT)  # homing operation start
+            # held until done: homing attained may be high from a homing before, and a drive
+            # takes its controlword once a cycle (an edge cleared before it looked is none)
             deadline = time.monotonic() + 1.0
-            while not self._get(p.STATUSWORD) & p.SW_HOMING_ATTAINED:
+            while not (self._get(p.STATUSWORD) & p.SW_HOMING_ATTAINED
+                       and abs(self._get(p.POSITION_ACTUAL) - home) <= 2):
                 if time.monotonic() > deadline:
                     raise TurntableError(f"{self.name}: homing (method 35) not attained within 1 s")
-                time.sleep(self.sync_period_s)
+                time.sleep(self.sync_period_s / 4)
             self._set(p.CONTROLWORD, 0x0F)
         self._or_halt(go)
         self.wait_for(lambda s: abs(s.angle_deg - angle_deg) < 2 / self.counts_per_deg, timeout=1.0)
