@@ -65,7 +65,7 @@ def _the_run(runs: Path) -> dict:
 
 
 @pytest.mark.parametrize("sig, timing", [(signal.SIGINT, "device"), (signal.SIGTERM, "device"),
-                                         (signal.SIGINT, "host")])
+                                         (signal.SIGINT, "host"), (signal.SIGTERM, "host")])
 def test_a_signal_mid_run_stops_the_table_and_ends_the_run(chamber, sig, timing):
     config, session, backdoor, runs = chamber
     session.write_text(SESSION + f'timing = "{timing}"\n')

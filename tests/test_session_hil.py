@@ -560,6 +560,35 @@ def test_a_latched_report_lost_just_before_an_abort_is_learnt_as_the_run_ends(ch
     assert backdoor.call("state")["queue_len"] == 0 and not backdoor.call("turntable")["moving"]
 
 
+def test_an_unexpected_exception_mid_run_still_stops_cancels_and_records(chamber, tmp_path, monkeypatch):
+    """A bug (here a ValueError in the step loop's bookkeeping as step 4 latches) ends the run as
+    a fault named by its type: the table stopped before the run's end, the pending timed latches
+    cancelled, the run written and readable, and the exception raised to the caller."""
+    from rishw.session.run import Run
+
+    inst, backdoor = chamber
+    on_latched = Run.on_latched
+
+    def fail_at_step_4(self, step):
+        on_latched(self, step)
+        if step.index == 4:
+            raise ValueError("injected")
+
+    monkeypatch.setattr(Run, "on_latched", fail_at_step_4)
+    with pytest.raises(ValueError, match="injected"):
+        _run(chamber, tmp_path, plan="row-by-row")
+    (path,) = tmp_path.iterdir()
+    on_disk = read_run(path)
+    ended = on_disk["summary"]["ended"]
+    assert on_disk["finished"] and ended == "fault: ValueError: injected", ended
+    events = on_disk["streams"]["events"]
+    assert any(e.get("event") == "turntable stopped" and e.get("why") == ended for e in events)
+    assert events[-1].get("event") == "run ended" and events[-1].get("ended") == ended
+    assert on_disk["summary"]["steps_detail"][4]["latched_us"] is not None
+    assert not backdoor.call("turntable")["moving"] and backdoor.call("turntable")["position_deg"] < 10.0
+    assert backdoor.call("state")["queue_len"] == 0, "pending timed latches cancelled"
+
+
 def test_device_timing_rejoins_the_plan_after_a_stall(chamber, tmp_path):
     """The session cannot reach the RIS port for longer than its queue of bookings covers (here
     the port held 1.2 s; a GIL-starved host does the same): the steps due meanwhile are late, and
