@@ -192,7 +192,9 @@ def test_a_first_signal_just_as_the_run_ends_still_stops_and_records_it(chamber,
 
 
 def test_time_synchronised_steps_keep_the_plans_intervals_from_one_origin(chamber, tmp_path):
-    """sync = "time": step k at t0 + t_k, t0 the crossing of the start angle, fixed once crossed."""
+    """sync = "time": step k at t0 + t_k, t0 the predicted crossing of the start angle, fixed
+    before the first step is booked (refined until the crossing, the first steps' bookings were
+    from origins up to 106 us apart in a loaded suite run)."""
     result, latches = _run(chamber, tmp_path, plan="row-by-row", sync="time")
     s = result.summary
     assert s["ended"] == "done" and s["sync"] == "time" and s["steps_latched"] == 16 and len(latches) == 16
@@ -205,7 +207,10 @@ def test_time_synchronised_steps_keep_the_plans_intervals_from_one_origin(chambe
     true_angle = np.array(chamber[1].call("angles", times_ns=true_ns.tolist())["angles_deg"])
     assert np.median(np.abs(true_angle - [st["angle_deg"] for st in steps])) <= ANGLE_MEDIAN_DEG
     events = read_run(result.path)["streams"]["events"]
-    assert sum(e.get("event") == "time origin fixed: the table crossed the start angle" for e in events) == 1
+    assert sum(e.get("event") == "time origin fixed: the first step is due within the booking horizon"
+               for e in events) == 1
+    booked_origin = {st["scheduled_ns"] - round(st["plan_t_s"] * 1e9) for st in steps if not st["late"]}
+    assert max(booked_origin) - min(booked_origin) <= 2, "every booking from the one origin (ns rounding)"
 
 
 def test_direct_switching_collapses_and_flip_budget_does_not(chamber, tmp_path):

@@ -38,7 +38,6 @@ UNREPORTED_S = 0.1  # a booking this far past its instant with no LATCHED report
 LOOP_S = 0.002
 WINDOW = 8  # bookings sent before their replies are read: a round trip for eight (PROTOCOL.md: up to 16)
 BOOKING_GAP_NS = 2_000  # between two bookings' instants at least: never one device microsecond for two
-T0_SAMPLES = 50  # sync = "time": t0 fixed from a line through at least this many positions (0.5 s at 100 Hz)
 
 
 def soonest_booking_ns() -> int:
@@ -56,7 +55,7 @@ class TimedSteps:
         self.lock = run.inst.keeper.port_lock
         self.steps = run.steps
         self.first = 0  # steps before it have latched
-        self.t0_ns: int | None = None  # sync = "time": the crossing of the start angle, once passed
+        self.t0_ns: int | None = None  # sync = "time": the predicted crossing of the start angle, once fixed
 
     def predict(self, line, step) -> int:
         if self.run.spec.sync == "angle":
@@ -64,16 +63,18 @@ class TimedSteps:
         return self.origin_ns(line) + int(step.plan_t_s * 1e9)
 
     def origin_ns(self, line) -> int:
-        """t0 for sync = "time": the predicted crossing of the start angle, refined until the table
-        has passed it (by a line through T0_SAMPLES positions or more) and fixed from then on, so
-        every deadline is t0 + t_k from one origin and a time-synchronised run does not follow
-        the angle."""
+        """t0 for sync = "time": the predicted crossing of the start angle, fixed the moment the
+        first step comes within HORIZON_S, before anything is booked or handed over, so every
+        deadline is t0 + t_k from one origin and a time-synchronised run does not follow the
+        angle. (Refined until the table had crossed, it left the first steps booked from
+        origins up to 0.1 ms apart on a loaded host.)"""
         if self.t0_ns is not None:
             return self.t0_ns
         t0 = line.time_at(self.run.spec.from_deg)
-        if t0 <= time.monotonic_ns() and line.samples >= T0_SAMPLES:
+        if t0 + int(self.steps[0].plan_t_s * 1e9) - time.monotonic_ns() <= HORIZON_S * 1e9:
             self.t0_ns = t0
-            log.info("time origin fixed: the table crossed the start angle", from_deg=self.run.spec.from_deg)
+            log.info("time origin fixed: the first step is due within the booking horizon",
+                     from_deg=self.run.spec.from_deg, fit_samples=line.samples)
         return t0
 
     def done(self) -> bool:
