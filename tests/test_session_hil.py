@@ -43,8 +43,8 @@ def _run(chamber, tmp_path, **spec):
     inst, backdoor = chamber
     before = backdoor.call("latches")["count"]
     # a longer run-up than the default: the angle fit is a second old at the first step
-    result = run(SessionSpec(name="t", clock_history_s=HISTORY_S, preroll_deg=10.0, **spec), config.load(None), inst,
-                 tmp_path)
+    result = run(SessionSpec(**{"name": "t", "clock_history_s": HISTORY_S, "preroll_deg": 10.0, **spec}),
+                 config.load(None), inst, tmp_path)
     latches = [e for e in backdoor.call("latches", since=before)["latches"] if e["source"] == "schedule"]
     return result, latches
 
@@ -191,11 +191,12 @@ def test_a_first_signal_just_as_the_run_ends_still_stops_and_records_it(chamber,
     assert not backdoor.call("turntable")["moving"] and backdoor.call("state")["queue_len"] == 0
 
 
-def test_time_synchronised_steps_keep_the_plans_intervals_from_one_origin(chamber, tmp_path):
+@pytest.mark.parametrize("preroll_deg", [10.0, 5.0])  # 5: the default, a young line at the horizon
+def test_time_synchronised_steps_keep_the_plans_intervals_from_one_origin(chamber, tmp_path, preroll_deg):
     """sync = "time": step k at t0 + t_k, t0 the predicted crossing of the start angle, fixed
     before the first step is booked (refined until the crossing, the first steps' bookings were
     from origins up to 106 us apart in a loaded suite run)."""
-    result, latches = _run(chamber, tmp_path, plan="row-by-row", sync="time")
+    result, latches = _run(chamber, tmp_path, plan="row-by-row", sync="time", preroll_deg=preroll_deg)
     s = result.summary
     assert s["ended"] == "done" and s["sync"] == "time" and s["steps_latched"] == 16 and len(latches) == 16
     steps = s["steps_detail"]
@@ -207,10 +208,10 @@ def test_time_synchronised_steps_keep_the_plans_intervals_from_one_origin(chambe
     true_angle = np.array(chamber[1].call("angles", times_ns=true_ns.tolist())["angles_deg"])
     assert np.median(np.abs(true_angle - [st["angle_deg"] for st in steps])) <= ANGLE_MEDIAN_DEG
     events = read_run(result.path)["streams"]["events"]
-    assert sum(e.get("event") == "time origin fixed: the first step is due within the booking horizon"
-               for e in events) == 1
+    (fixed,) = [e for e in events if e.get("event") == "time origin fixed"]
+    assert fixed["fit_samples"] >= 10 and fixed["first_step_in_ms"] <= 300, fixed
     booked_origin = {st["scheduled_ns"] - round(st["plan_t_s"] * 1e9) for st in steps if not st["late"]}
-    assert max(booked_origin) - min(booked_origin) <= 2, "every booking from the one origin (ns rounding)"
+    assert max(booked_origin, default=0) - min(booked_origin, default=0) <= 2, "every booking from the one origin"
 
 
 def test_direct_switching_collapses_and_flip_budget_does_not(chamber, tmp_path):

@@ -38,6 +38,8 @@ UNREPORTED_S = 0.1  # a booking this far past its instant with no LATCHED report
 LOOP_S = 0.002
 WINDOW = 8  # bookings sent before their replies are read: a round trip for eight (PROTOCOL.md: up to 16)
 BOOKING_GAP_NS = 2_000  # between two bookings' instants at least: never one device microsecond for two
+T0_SAMPLES = 50  # sync = "time": t0 fixed from a line through this many positions (0.5 s at 100 Hz) ...
+T0_LAST_S = 3 * MIN_LEAD_S  # ... or this long before the first step at the latest (then booked at once)
 
 
 def soonest_booking_ns() -> int:
@@ -63,18 +65,21 @@ class TimedSteps:
         return self.origin_ns(line) + int(step.plan_t_s * 1e9)
 
     def origin_ns(self, line) -> int:
-        """t0 for sync = "time": the predicted crossing of the start angle, fixed the moment the
-        first step comes within HORIZON_S, before anything is booked or handed over, so every
-        deadline is t0 + t_k from one origin and a time-synchronised run does not follow the
-        angle. (Refined until the table had crossed, it left the first steps booked from
-        origins up to 0.1 ms apart on a loaded host.)"""
+        """t0 for sync = "time": the predicted crossing of the start angle, fixed before anything
+        is booked or handed over (`window` holds the steps until then), so every deadline is
+        t0 + t_k from one origin and a time-synchronised run does not follow the angle. Fixed
+        once the first step is within HORIZON_S and the line holds T0_SAMPLES positions, or at
+        the latest T0_LAST_S before that step: a line of the default run-up is some 15
+        positions old at the horizon. (Refined until the table had crossed, it left the first
+        steps booked from origins up to 0.1 ms apart on a loaded host.)"""
         if self.t0_ns is not None:
             return self.t0_ns
         t0 = line.time_at(self.run.spec.from_deg)
-        if t0 + int(self.steps[0].plan_t_s * 1e9) - time.monotonic_ns() <= HORIZON_S * 1e9:
+        due_ns = t0 + int(self.steps[0].plan_t_s * 1e9) - time.monotonic_ns()
+        if due_ns <= HORIZON_S * 1e9 and (line.samples >= T0_SAMPLES or due_ns <= T0_LAST_S * 1e9):
             self.t0_ns = t0
-            log.info("time origin fixed: the first step is due within the booking horizon",
-                     from_deg=self.run.spec.from_deg, fit_samples=line.samples)
+            log.info("time origin fixed", from_deg=self.run.spec.from_deg, fit_samples=line.samples,
+                     first_step_in_ms=round(due_ns / 1e6, 1))
         return t0
 
     def done(self) -> bool:
@@ -88,7 +93,8 @@ class TimedSteps:
             raise RisError(f"steps {missing[:10]}{' ...' if len(missing) > 10 else ''} {what}; check the RIS link")
 
     def window(self, line, now: int) -> list:
-        """The steps not latched up to the horizon, each with its newest prediction."""
+        """The steps not latched up to the horizon, each with its newest prediction (none while
+        a time-synchronised run's origin is not fixed)."""
         out = []
         for step in self.steps[self.first:]:
             if step.latched_us is None:
@@ -96,7 +102,7 @@ class TimedSteps:
                 if step.planned_ns - now > HORIZON_S * 1e9:
                     break
                 out.append(step)
-        return out
+        return out if self.run.spec.sync == "angle" or self.t0_ns is not None else []
 
 
 class DeviceTimedSteps(TimedSteps):
