@@ -59,6 +59,20 @@ def _stopped_within(backdoor, seconds: float) -> bool:
     return False
 
 
+def _switching(chamber, timing: str) -> tuple[subprocess.Popen, int]:
+    """A run in this timing, started and turning, its start table and 2 steps latched: (its
+    process, the emulator's latch count before it)."""
+    config, session, backdoor, runs = chamber
+    session.write_text(SESSION + f'timing = "{timing}"\n')
+    before = backdoor.call("latches")["count"]
+    proc = _start(config, session, runs)
+    _wait_turning(backdoor, proc)
+    deadline = time.monotonic() + 30
+    while backdoor.call("latches")["count"] < before + 3 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return proc, before
+
+
 def _the_run(runs: Path) -> dict:
     (path,) = [p for p in runs.iterdir() if p.is_dir()]
     return read_run(path)
@@ -68,13 +82,7 @@ def _the_run(runs: Path) -> dict:
                                          (signal.SIGINT, "host"), (signal.SIGTERM, "host")])
 def test_a_signal_mid_run_stops_the_table_and_ends_the_run(chamber, sig, timing):
     config, session, backdoor, runs = chamber
-    session.write_text(SESSION + f'timing = "{timing}"\n')
-    before = backdoor.call("latches")["count"]
-    proc = _start(config, session, runs)
-    _wait_turning(backdoor, proc)
-    deadline = time.monotonic() + 30
-    while backdoor.call("latches")["count"] < before + 3 and time.monotonic() < deadline:  # the start table, 2 steps
-        time.sleep(0.01)
+    proc, before = _switching(chamber, timing)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 128 + sig, err
@@ -246,13 +254,7 @@ def test_a_ris_controller_that_restarts_mid_run_ends_it_at_once(chamber, timing)
     restart is seen (the clock began again: the clock keeper's TIME, host timing's ACKs), not at
     the table's end, and it says so."""
     config, session, backdoor, runs = chamber
-    session.write_text(SESSION + f'timing = "{timing}"\n')
-    before = backdoor.call("latches")["count"]
-    proc = _start(config, session, runs)
-    _wait_turning(backdoor, proc)
-    deadline = time.monotonic() + 30
-    while backdoor.call("latches")["count"] < before + 3 and time.monotonic() < deadline:  # the start table, 2 steps
-        time.sleep(0.01)
+    proc, before = _switching(chamber, timing)
     backdoor.call("reset")
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 2, err
