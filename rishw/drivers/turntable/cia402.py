@@ -107,6 +107,7 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
         self._last_sample_sync = -1
         self._offsets: deque = deque(maxlen=200)  # with a drive-side sample time: host_rx_ns - drive_ns
         self._drive_offset: int | None = None  # the offset the stamps use
+        self._drive_sample_ns = 0  # the drive time of the sample before
         self._threads: list[threading.Thread] = []
         self._running = False
         self._heartbeat_on = False

@@ -228,14 +228,16 @@ class Supervision:
 
     def _drive_time(self, drive_ns: int, received: int) -> int:
         """The drive's 32-bit microsecond clock, unwrapped against ours by the smallest delay seen.
-        A smaller one learnt (the frames before it all read late, a busy host) is slewed in, half
-        a SYNC period per sample, not stepped: a step back of more than one period made a stamp
-        earlier than the one before it."""
+        A smaller one learnt (the frames before it all read late, a busy host) is slewed in, by
+        at most half the drive time since the previous sample, not stepped: a step back of more
+        than that made a stamp earlier than the one before it (a late SYNC thread sends the next
+        SYNC soon after, so samples can be far closer than a SYNC period)."""
         self._offsets.append(received - drive_ns)
         offset = min(self._offsets)
         if self._drive_offset is not None:
-            offset = max(offset, self._drive_offset - int(self.sync_period_s * 5e8))
-        self._drive_offset = offset
+            since_ns = (drive_ns - self._drive_sample_ns) % (2**32 * 1000)
+            offset = max(offset, self._drive_offset - since_ns // 2)
+        self._drive_offset, self._drive_sample_ns = offset, drive_ns
         t = drive_ns + offset
         while received - t > 2**31 * 1000:
             t += 2**32 * 1000
