@@ -74,12 +74,16 @@ class InstrumentMonitor:
     def start(self) -> None:
         self._thread.start()
 
-    def close(self, timeout_s: float = 10.0) -> None:
+    def stop(self) -> None:
+        """No probe from now on; the one under way ends by its own timeouts."""
         self._closed.set()
         self._wake.set()
         with self._probed:
             self._probed.notify_all()
-        self._thread.join(timeout=timeout_s)  # a probe under way ends by its own timeouts (a daemon thread)
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        self.stop()
+        self._thread.join(timeout=timeout_s)  # a daemon thread: one still probing does not hold the exit
 
     def alive(self) -> bool:
         return self._thread.is_alive()

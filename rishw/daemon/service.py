@@ -65,6 +65,7 @@ class Daemon:
         self.monitor = InstrumentMonitor(self._sections(),
                                          lambda name, state: self.hub.publish("instrument", name=name, **state))
         self.worker = Worker(self.queue, self.hub, self.monitor, chamber_file, runs_root, state_dir)
+        self._closing = False
 
     def _sections(self) -> dict:
         return sections_of(configuration.load(self.chamber_file))
@@ -102,8 +103,15 @@ class Daemon:
                 "emulated": self.emulated, "runs": str(self.runs_root)}
 
     def close(self) -> None:
+        """Within SHUTDOWN_S of the signal: the run ended (its own 4 s), the probes stopped first
+        (none starts as the run ends), the event streams ended last (their "finished" said)."""
+        if self._closing:
+            return
+        self._closing = True
+        deadline = time.monotonic() + SHUTDOWN_S - 0.5
+        self.monitor.stop()
         self.worker.close(SHUTDOWN_S - 1.0)
-        self.monitor.close(0.5)  # within the 5 s promised
+        self.monitor.close(max(0.0, deadline - time.monotonic()))
         self.hub.close()
 
 
