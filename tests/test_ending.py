@@ -22,6 +22,7 @@ from rishw.drivers.turntable.cia402 import Cia402Turntable
 from rishw.errors import ConfigError
 from rishw.interrupts import ESTOP, Interrupted, estop_asked, held, signals_raise, stopping
 from rishw.session import SessionSpec
+from rishw.session.finalize import Finalizer
 from rishw.session.host_timing import step_cpus
 from rishw.session.instruments import make_ris
 from rishw.store import RunWriter
@@ -218,3 +219,33 @@ def test_run_files_that_cannot_be_flushed_are_said_once_and_flushed_again(tmp_pa
         writer.close()
     said = [e for e in logged if e["event"].startswith("run files cannot be written")]
     assert len(said) == 1 and "No space left on device" in said[0]["error"]
+
+
+def _await_ignored(pid: int, sig: int, timeout_s: float = 30.0) -> None:
+    """Until the process ignores sig (its SigIgn mask in /proc)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        status = dict(line.split(":\t", 1) for line in open(f"/proc/{pid}/status").read().splitlines() if ":\t" in line)
+        if int(status["SigIgn"], 16) >> (sig - 1) & 1:
+            return
+        assert time.monotonic() < deadline, "the finalize process never set its SIGTERM handler"
+        time.sleep(0.01)
+
+
+def test_the_finalize_process_started_ahead_says_what_failed_and_ends_when_not_needed(tmp_path):
+    """Started with the run (its imports while the run prepares): it outlives the SIGTERM
+    systemd's stop sends every process of the service; a run directory it cannot read is one
+    line back, not an exception; one the run never needed ends with its stdin."""
+    writer = RunWriter(tmp_path, "t")
+    writer.append("events", {"event": "run started"})
+    writer.close()
+    finalizer = Finalizer()
+    _await_ignored(finalizer.proc.pid, signal.SIGTERM)
+    finalizer.proc.send_signal(signal.SIGTERM)
+    assert finalizer.finish(writer.path, 0.0, "t") is None and (writer.path / "run.h5").exists()
+    failed = Finalizer().finish(tmp_path / "no-such-run", 0.0, "t")
+    assert failed and "Traceback" not in failed and "no-such-run" in failed
+    unused = Finalizer()
+    proc = unused.proc
+    unused.close()
+    assert proc.returncode == 0 and unused.proc is None

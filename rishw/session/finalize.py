@@ -2,12 +2,17 @@
 
 Drawing 200,000 samples and writing HDF5 hold the interpreter for tens to hundreds of ms at a
 time; in the run's process that is time the drivers' threads (the drive's heartbeat) wait, so
-the run asks this module to do it apart and waits (`python -m rishw.session.finalize DIR`).
+the run asks this module to do it apart and waits. The process is started with the run
+(`Finalizer`) and imports numpy, matplotlib and h5py while the run prepares (over a second,
+most of the work): the run's end waits only for the drawing and the writing, which keeps a
+daemon's stop within its 5 s.
 """
 
 from __future__ import annotations
 
-import argparse
+import importlib
+import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -32,26 +37,59 @@ def finalize(path: Path, offset_db: float, title: str) -> None:
     write_hdf5(path, run)
 
 
-def finalize_apart(path: Path, offset_db: float, title: str) -> str | None:
-    """finalize() in a child process; None, or what went wrong (the JSON files hold everything)."""
-    try:
-        out = subprocess.run([sys.executable, "-m", "rishw.session.finalize", str(path), "--offset-db",
-                              repr(offset_db), "--title", title], capture_output=True, text=True, timeout=TIMEOUT_S,
-                             process_group=0)  # a terminal's Ctrl-C is the run's to handle
-    except (OSError, subprocess.TimeoutExpired) as exc:
-        return str(exc)
-    return None if out.returncode == 0 else (out.stderr.strip().splitlines() or ["exit %d" % out.returncode])[-1]
+class Finalizer:
+    """A finalize process started ahead, waiting on its stdin for the run's directory (one JSON
+    line); without it (the run ended before it had files), its stdin's end ends it. SIGTERM is
+    ignored from its first line: systemd's stop sends it to every process of the service at
+    once, and this one exists to complete the run's files (the run waits at most TIMEOUT_S)."""
+
+    def __init__(self) -> None:
+        try:
+            self.proc: subprocess.Popen | None = subprocess.Popen(
+                [sys.executable, "-c", "import signal; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+                 "from rishw.session.finalize import serve; serve()"], stdin=subprocess.PIPE,
+                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                process_group=0)  # a terminal's Ctrl-C is the run's to handle
+            self.error = None
+        except OSError as exc:
+            self.proc, self.error = None, f"finalize process not started: {exc}"  # finish() says it
+
+    def finish(self, path: Path, offset_db: float, title: str) -> str | None:
+        """finalize() of the run in that process; None, or what went wrong (the JSON files hold everything)."""
+        proc, self.proc = self.proc, None
+        if proc is None:
+            return self.error
+        job = json.dumps({"path": str(path), "offset_db": offset_db, "title": title}) + "\n"
+        try:  # a process that ended already: its stderr says why
+            _, err = proc.communicate(job, timeout=TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+            return f"level.png and run.h5 not written within {TIMEOUT_S:g} s: finalize process killed"
+        if proc.returncode == 0:
+            return None
+        return (err.strip().splitlines() or [f"finalize process exit {proc.returncode}"])[-1]
+
+    def close(self) -> None:
+        """Not needed (the run ended before its files): ended by its stdin's end, waited for shortly."""
+        if self.proc is None:
+            return
+        proc, self.proc = self.proc, None
+        try:
+            proc.communicate(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("path")
-    ap.add_argument("--offset-db", type=float, required=True)
-    ap.add_argument("--title", default="")
-    args = ap.parse_args()
-    finalize(Path(args.path), args.offset_db, args.title)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+def serve() -> None:
+    """The libraries first, then the run's directory from stdin (none: nothing to do). At the
+    normal priority, not the run's raised one it inherits: it imports while the run prepares."""
+    if os.getpriority(os.PRIO_PROCESS, 0) < 0:
+        os.setpriority(os.PRIO_PROCESS, 0, 0)
+    for module in ("h5py", "rishw.plots", "rishw.session.analysis", "rishw.store"):  # ahead: most of the time
+        importlib.import_module(module)
+    line = sys.stdin.readline()
+    if line.strip():
+        job = json.loads(line)
+        finalize(Path(job["path"]), float(job["offset_db"]), job["title"])

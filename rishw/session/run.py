@@ -37,7 +37,7 @@ from rishw.session.host_timing import HostTimedSteps, step_cpus
 from rishw.session.instruments import Instruments
 from rishw.session.spec import SessionSpec
 from rishw.session.steps import StepRecord, SwitchLog, step_records
-from rishw.session.finalize import TIMEOUT_S as FINALIZE_TIMEOUT_S, finalize_apart
+from rishw.session.finalize import TIMEOUT_S as FINALIZE_TIMEOUT_S, Finalizer
 from rishw.store import RunWriter, read_stream
 
 log = structlog.get_logger("rishw.session")
@@ -90,6 +90,8 @@ class Run:
         fit = self._fit = AngleFit(self.spec.speed_deg_s, velocity_noise_deg_s=self.turntable.velocity_noise_deg_s)
         listener = self._position_listener(fit)
         writer = self.writer = RunWriter(self.runs_root, self.spec.name)
+        self._finalizer = Finalizer()  # importing its libraries while the run prepares
+        self._while_moving.callback(self._finalizer.close)  # if the run ends before its files
         self._switches = SwitchLog(writer.append)
         ended, moved, sink = "done", False, None
         try:  # from the moment the run directory exists: a signal now still ends it with a summary
@@ -363,7 +365,7 @@ class Run:
         title = f"{self.spec.name}: {self.spec.plan}, {self.spec.sync}-synchronised, {self.spec.timing} timing ({ended})"
         with interrupts.stopping(f"writing level.png and run.h5 (at most {FINALIZE_TIMEOUT_S:g} s; the run's "
                                  f"files are complete)"):
-            failed = finalize_apart(self.writer.path, self.cfg.link.offset_db(self.cfg.surface), title)
+            failed = self._finalizer.finish(self.writer.path, self.cfg.link.offset_db(self.cfg.surface), title)
         if failed:  # the JSON files hold everything already
             log.error("level.png and run.h5 not written", error=failed)
         return RunResult(self.writer.path, summary)
