@@ -235,7 +235,7 @@ def _await_ignored(pid: int, sig: int, timeout_s: float = 30.0) -> None:
 def test_the_finalize_process_started_ahead_says_what_failed_and_ends_when_not_needed(tmp_path):
     """Started with the run (its imports while the run prepares): it outlives the SIGTERM
     systemd's stop sends every process of the service; a run directory it cannot read is one
-    line back, not an exception; one the run never needed ends with its stdin."""
+    line back, not an exception; one the run never needed is ended."""
     writer = RunWriter(tmp_path, "t")
     writer.append("events", {"event": "run started"})
     writer.close()
@@ -248,4 +248,4 @@ def test_the_finalize_process_started_ahead_says_what_failed_and_ends_when_not_n
     unused = Finalizer()
     proc = unused.proc
     unused.close()
-    assert proc.returncode == 0 and unused.proc is None
+    assert proc.returncode is not None and unused.proc is None

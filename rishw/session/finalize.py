@@ -39,7 +39,7 @@ def finalize(path: Path, offset_db: float, title: str) -> None:
 
 class Finalizer:
     """A finalize process started ahead, waiting on its stdin for the run's directory (one JSON
-    line); without it (the run ended before it had files), its stdin's end ends it. SIGTERM is
+    line), or killed if the run ended before it had files. SIGTERM is
     ignored from its first line: systemd's stop sends it to every process of the service at
     once, and this one exists to complete the run's files (the run waits at most TIMEOUT_S)."""
 
@@ -71,13 +71,9 @@ class Finalizer:
         return (err.strip().splitlines() or [f"finalize process exit {proc.returncode}"])[-1]
 
     def close(self) -> None:
-        """Not needed (the run ended before its files): ended by its stdin's end, waited for shortly."""
-        if self.proc is None:
-            return
+        """Not needed (the run ended before its files): ended at once, mid-import as it may be."""
         proc, self.proc = self.proc, None
-        try:
-            proc.communicate(timeout=5.0)
-        except subprocess.TimeoutExpired:
+        if proc is not None:
             proc.kill()
             proc.communicate()
 
