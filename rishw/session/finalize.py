@@ -39,9 +39,9 @@ def finalize(path: Path, offset_db: float, title: str) -> None:
 
 class Finalizer:
     """A finalize process started ahead, waiting on its stdin for the run's directory (one JSON
-    line), or killed if the run ended before it had files. SIGTERM is
-    ignored from its first line: systemd's stop sends it to every process of the service at
-    once, and this one exists to complete the run's files (the run waits at most TIMEOUT_S)."""
+    line), or killed if the run ended before it had files. SIGTERM is ignored from its first
+    line: systemd's stop sends it to every process of the service at once, and this one exists
+    to complete the run's files (the run waits for it at most TIMEOUT_S)."""
 
     def __init__(self) -> None:
         try:
