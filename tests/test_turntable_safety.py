@@ -421,20 +421,22 @@ def test_positions_stamped_from_the_drive_clock_when_configured(tmp_path):
             check_stamps_against_the_truth(tt, backdoor, endpoints["turntable_can"]["counts_per_deg"])
 
 
-@pytest.mark.parametrize("bunched_ms", [None, 0.5], ids=["periodic", "bunched"])
-def test_drive_clock_stamps_never_go_back_when_a_smaller_delay_is_learnt(bunched_ms):
+@pytest.mark.parametrize("case", ["periodic", "bunched", "wrapping"])
+def test_drive_clock_stamps_never_go_back_when_a_smaller_delay_is_learnt(case):
     """Every frame read 30 ms late for a while (a busy host), then one on time: the new offset is
     slewed in, so no stamp is earlier than the one before (a loaded suite run saw one). Also when
-    a late SYNC thread sends the SYNCs after it close together (the drive samples at each)."""
+    a late SYNC thread sends the SYNCs after it close together (the drive samples at each), and
+    across the drive clock's wrap (32-bit microseconds: every 71.6 minutes)."""
     tt = Cia402Turntable("socket://127.0.0.1:9")  # never opened: the stamping alone
-    period_ns, offset_ns = 10_000_000, 5_000_000_000
-    delays_ms = [30] * 50 + [0.2] + [1] * 20
-    drive_ns = [k * period_ns for k in range(len(delays_ms))]
-    if bunched_ms:
-        drive_ns[50:55] = [drive_ns[50] + int(k * bunched_ms * 1e6) for k in range(5)]
-    stamps = [tt._drive_time(t, t + offset_ns + int(d * 1e6)) for t, d in zip(drive_ns, delays_ms)]
+    period_ns, offset_ns, wrap_ns = 10_000_000, 5_000_000_000, 2**32 * 1000
+    delays_ms = [30] * 250 + [0.2] + [1] * 50
+    host_ns = [offset_ns + k * period_ns for k in range(len(delays_ms))]  # the true sampling instants
+    if case == "bunched":
+        host_ns[250:255] = [host_ns[250] + int(k * 0.5e6) for k in range(5)]
+    start_ns = wrap_ns - 100 * period_ns if case == "wrapping" else 0
+    stamps = [tt._drive_time((start_ns + t - offset_ns) % wrap_ns, t + int(d * 1e6)) for t, d in zip(host_ns, delays_ms)]
     assert all(b > a for a, b in zip(stamps, stamps[1:]))
-    assert stamps[-1] == drive_ns[-1] + offset_ns + 200_000, "the smaller delay taken in the end"
+    assert stamps[-1] == host_ns[-1] + 200_000, "the smaller delay taken in the end"
 
 
 def test_config_values_of_the_wrong_type_are_one_line(chamber, capsys, tmp_path):

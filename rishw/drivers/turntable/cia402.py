@@ -105,9 +105,9 @@ class Cia402Turntable(SetUp, Supervision, Turntable):
         self._syncs: deque = deque(maxlen=math.ceil(1.5 * self.stale_after_s / sync_period_s) + 16)
         self._sync_index = 0
         self._last_sample_sync = -1
-        self._offsets: deque = deque(maxlen=200)  # with a drive-side sample time: host_rx_ns - drive_ns
-        self._drive_offset: int | None = None  # the offset the stamps use
-        self._drive_sample_ns = 0  # the drive time of the sample before
+        self._offsets: deque = deque(maxlen=200)  # with a drive-side sample time: host_rx_ns - drive time
+        self._drive_offset: int | None = None  # the offset the stamps use (None: no sample yet)
+        self._drive_sample_ns = self._drive_unwrapped_ns = 0  # the sample before: as read, and unwrapped
         self._threads: list[threading.Thread] = []
         self._running = False
         self._heartbeat_on = False

@@ -33,6 +33,8 @@ class SetUp:
     """open() and close() of a Cia402Turntable."""
 
     def open(self) -> None:
+        self._offsets.clear()  # a reopened drive's clock may have begun again
+        self._drive_offset = None
         self.network = canopen.Network()
         try:
             if self.can_link:

@@ -227,21 +227,23 @@ class Supervision:
             self.log.error("turntable position not decoded", drive=self.name, error=str(exc))
 
     def _drive_time(self, drive_ns: int, received: int) -> int:
-        """The drive's 32-bit microsecond clock, unwrapped against ours by the smallest delay seen.
-        A smaller one learnt (the frames before it all read late, a busy host) is slewed in, by
-        at most half the drive time since the previous sample, not stepped: a step back of more
-        than that made a stamp earlier than the one before it (a late SYNC thread sends the next
-        SYNC soon after, so samples can be far closer than a SYNC period)."""
-        self._offsets.append(received - drive_ns)
+        """The drive's 32-bit microsecond clock, unwrapped (a count of the time it turned since
+        the first sample) and mapped onto ours by the smallest delay seen. A smaller one learnt
+        (the frames before it all read late, a busy host) is slewed in, by at most half the
+        drive time since the previous sample, not stepped: a step back of more than that made a
+        stamp earlier than the one before it (a late SYNC thread sends the next SYNC soon after,
+        so samples can be far closer than a SYNC period)."""
+        if self._drive_offset is None:
+            since_ns, unwrapped = 0, drive_ns
+        else:
+            since_ns = (drive_ns - self._drive_sample_ns) % (2**32 * 1000)
+            unwrapped = self._drive_unwrapped_ns + since_ns
+        self._offsets.append(received - unwrapped)
         offset = min(self._offsets)
         if self._drive_offset is not None:
-            since_ns = (drive_ns - self._drive_sample_ns) % (2**32 * 1000)
             offset = max(offset, self._drive_offset - since_ns // 2)
-        self._drive_offset, self._drive_sample_ns = offset, drive_ns
-        t = drive_ns + offset
-        while received - t > 2**31 * 1000:
-            t += 2**32 * 1000
-        return t
+        self._drive_offset, self._drive_sample_ns, self._drive_unwrapped_ns = offset, drive_ns, unwrapped
+        return unwrapped + offset
 
     def _on_emcy(self, emcy) -> None:
         self.log.error("turntable drive emergency", drive=self.name, code=f"0x{emcy.code:04X}",
