@@ -217,7 +217,7 @@ def serve(daemon: Daemon, listeners: list[tuple[socket.socket, str | None]]) -> 
         servers = []
         for sock, token in listeners:
             cfg = uvicorn.Config(make_app(daemon, token), log_config=None, access_log=False,
-                                 timeout_graceful_shutdown=1, lifespan="off")
+                                 timeout_graceful_shutdown=0.5, lifespan="off")
             servers.append(_Server(cfg))
         tasks = [asyncio.create_task(s.serve(sockets=[sock])) for s, (sock, _) in zip(servers, listeners)]
         while not all(s.started for s in servers):
@@ -231,8 +231,12 @@ def serve(daemon: Daemon, listeners: list[tuple[socket.socket, str | None]]) -> 
 
 
 def _close_then(daemon: Daemon, loop, stop: asyncio.Event) -> None:
-    daemon.close()
-    loop.call_soon_threadsafe(stop.set)
+    try:
+        daemon.close()
+    except Exception as exc:  # noqa: BLE001 - the service ends all the same
+        log.critical("daemon stop failed; the service ends: check the turntable", error=f"{type(exc).__name__}: {exc}")
+    finally:
+        loop.call_soon_threadsafe(stop.set)
 
 
 def run_daemon(config_path: str | None, emulated: bool, socket_path: str | None, listen: str | None,

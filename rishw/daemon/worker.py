@@ -160,6 +160,8 @@ class Worker:
             if self._closed.is_set() or not (self.running_queue and self.queue.items):
                 return None
         missing = self.monitor.missing(first_probe_s=30.0)
+        if self._closed.is_set():  # the monitor's stop ended that wait: the daemon is stopping
+            return None
         if missing:
             why = "; ".join(f"{n}: {e}" for n, e in missing.items())
             self.stop_queue(f"instruments missing ({why}); the next session waits")

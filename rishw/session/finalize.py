@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import importlib
 import json
-import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -39,14 +39,17 @@ def finalize(path: Path, offset_db: float, title: str) -> None:
 
 class Finalizer:
     """A finalize process started ahead, waiting on its stdin for the run's directory (one JSON
-    line), or killed if the run ended before it had files. SIGTERM is ignored from its first
-    line: systemd's stop sends it to every process of the service at once, and this one exists
-    to complete the run's files (the run waits for it at most TIMEOUT_S)."""
+    line), or killed if the run ended before it had files. From its first line it ignores
+    SIGTERM (systemd's stop sends it to every process of the service at once, and this one
+    exists to complete the run's files) and runs at the normal priority, not the run's raised
+    one it inherits; it ends itself TIMEOUT_S after its job came (a run killed meanwhile
+    waits for it no more)."""
 
     def __init__(self) -> None:
         try:
             self.proc: subprocess.Popen | None = subprocess.Popen(
-                [sys.executable, "-c", "import signal; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+                [sys.executable, "-c", "import os, signal; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+                 "os.setpriority(os.PRIO_PROCESS, 0, max(0, os.getpriority(os.PRIO_PROCESS, 0))); "
                  "from rishw.session.finalize import serve; serve()"], stdin=subprocess.PIPE,
                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                 process_group=0)  # a terminal's Ctrl-C is the run's to handle
@@ -79,13 +82,12 @@ class Finalizer:
 
 
 def serve() -> None:
-    """The libraries first, then the run's directory from stdin (none: nothing to do). At the
-    normal priority, not the run's raised one it inherits: it imports while the run prepares."""
-    if os.getpriority(os.PRIO_PROCESS, 0) < 0:
-        os.setpriority(os.PRIO_PROCESS, 0, 0)
+    """The libraries first (while the run prepares), then the run's directory from stdin
+    (none: nothing to do)."""
     for module in ("h5py", "rishw.plots", "rishw.session.analysis", "rishw.store"):  # ahead: most of the time
         importlib.import_module(module)
     line = sys.stdin.readline()
     if line.strip():
+        signal.alarm(int(TIMEOUT_S))  # SIGALRM's default: the process ends
         job = json.loads(line)
         finalize(Path(job["path"]), float(job["offset_db"]), job["title"])

@@ -89,9 +89,9 @@ class Run:
         self.plan = self._check()
         fit = self._fit = AngleFit(self.spec.speed_deg_s, velocity_noise_deg_s=self.turntable.velocity_noise_deg_s)
         listener = self._position_listener(fit)
-        writer = self.writer = RunWriter(self.runs_root, self.spec.name)
         self._finalizer = Finalizer()  # importing its libraries while the run prepares
         self._while_moving.callback(self._finalizer.close)  # if the run ends before its files
+        writer = self.writer = RunWriter(self.runs_root, self.spec.name)
         self._switches = SwitchLog(writer.append)
         ended, moved, sink = "done", False, None
         try:  # from the moment the run directory exists: a signal now still ends it with a summary
